@@ -1,0 +1,16 @@
+//! Benchmarks that compare flowdepth's components with outside baselines on the real
+//! data in `shared/data`.
+
+pub mod flow;
+pub mod geometry;
+
+/// Median of a non-empty list of timings (mean of the two middle values for an even count).
+pub fn median(values: &[f64]) -> f64 {
+    let mut v = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n == 0 {
+        return f64::NAN;
+    }
+    if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
+}

@@ -1,0 +1,2 @@
+//! Depth evaluation: metrics, dataset readers and reports.
+pub mod metrics;

@@ -1,0 +1,74 @@
+//! Candidate patch flows from a pose prior. A target pixel p with inverse depth rho is
+//! seen in the source at
+//!
+//!   p'(rho) ~ H p + rho e,   H = K_s R K_t^-1,   e = K_s t   (T_ts = [R | t]),
+//!
+//! so rho = 0 (infinite depth) gives the rotation-compensated flow and rho > 0 traces
+//! the epipolar line. The search tries these as starting points only: the flow it
+//! returns is refined freely in 2-D.
+
+use nalgebra::{Matrix3, Vector3};
+
+use crate::camera::Intrinsics;
+use crate::flow::PosePrior;
+
+/// The prior's geometry in the pixel coordinates of one pyramid level.
+pub(super) struct LevelPrior {
+    h: Matrix3<f64>,
+    e: Vector3<f64>,
+    /// Longest epipolar search in pixels of the level; 0 gives the infinite-depth
+    /// candidate only.
+    search_len: f64,
+}
+
+/// Intrinsics of pyramid level `level`: its pixel x covers full-resolution pixels
+/// 2^L x .. 2^L x + 2^L - 1, so its centre is at 2^L x + (2^L - 1) / 2.
+fn at_level(k: &Intrinsics, level: usize) -> Intrinsics {
+    let s = (1usize << level) as f64;
+    let o = 0.5 * (s - 1.0);
+    Intrinsics { fx: k.fx / s, fy: k.fy / s, cx: (k.cx - o) / s, cy: (k.cy - o) / s }
+}
+
+impl LevelPrior {
+    pub fn new(prior: &PosePrior, level: usize, search_len: f64) -> LevelPrior {
+        let (kt, ks) = (at_level(&prior.k_target, level), at_level(&prior.k_source, level));
+        let r = prior.t_ts.rotation.matrix();
+        let h = ks.matrix() * r * kt.inverse_matrix();
+        let e = ks.matrix() * prior.t_ts.translation.vector;
+        LevelPrior { h, e, search_len }
+    }
+
+    /// Pushes the flows of target pixel (x, y) at infinite depth and, when searching, at
+    /// inverse depths spaced about one pixel apart along the epipolar line, up to
+    /// `search_len` pixels from the first.
+    pub fn candidates(&self, x: f32, y: f32, out: &mut Vec<[f32; 2]>) {
+        let p = Vector3::new(x as f64, y as f64, 1.0);
+        let q0 = self.h * p;
+        if q0.z <= 1e-9 {
+            return;
+        }
+        let at = |q: Vector3<f64>| [(q.x / q.z - p.x) as f32, (q.y / q.z - p.y) as f32];
+        let inf = at(q0);
+        out.push(inf);
+        let (x0, y0) = (q0.x / q0.z, q0.y / q0.z);
+        let mut rho = 0.0;
+        // One candidate per pixel of search, plus slack for the uneven spacing.
+        for _ in 0..(2.0 * self.search_len) as usize {
+            let q = q0 + rho * self.e;
+            if q.z <= 1e-9 {
+                break;
+            }
+            // d p' / d rho = (e_xy q_z - q_xy e_z) / q_z^2.
+            let g = ((self.e.x * q.z - q.x * self.e.z).hypot(self.e.y * q.z - q.y * self.e.z)) / (q.z * q.z);
+            if g < 1e-12 {
+                break;
+            }
+            rho += 1.0 / g;
+            let q = q0 + rho * self.e;
+            if q.z <= 1e-9 || (q.x / q.z - x0).hypot(q.y / q.z - y0) > self.search_len {
+                break;
+            }
+            out.push(at(q));
+        }
+    }
+}

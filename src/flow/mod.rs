@@ -1,0 +1,41 @@
+//! Optical flow target -> source, behind one trait with several backends.
+
+pub mod builtin;
+pub mod supplied;
+
+use crate::camera::{Intrinsics, Pose};
+use crate::error::Result;
+use crate::grid::{FlowField, RgbImage};
+use crate::pipeline::Frame;
+
+/// What the window already knows about the two views: a backend may use it to start its
+/// search near the rigid-motion flow, but the flow it returns stays a free 2-D estimate.
+#[derive(Debug, Clone, Copy)]
+pub struct PosePrior {
+    pub k_target: Intrinsics,
+    pub k_source: Intrinsics,
+    /// Maps target-camera points to source-camera points.
+    pub t_ts: Pose,
+}
+
+/// Dense optical flow from `target` to `source` (same size): target pixel p is seen at
+/// p + flow(p) in the source.
+pub trait FlowEstimator: Send + Sync {
+    fn name(&self) -> &str;
+    fn estimate(&self, target: &RgbImage, source: &RgbImage, prior: Option<&PosePrior>) -> Result<FlowField>;
+}
+
+/// Where the pipeline gets the flow target -> source of a pair: a flow estimator (every
+/// [`FlowEstimator`] is one, run on the two frames' images) or the client's own flows
+/// ([`supplied`]).
+pub trait FlowProvider: Sync {
+    /// Flow from `frames[target]` to `frames[source]`; `prior` is what the window's poses
+    /// say about the two views.
+    fn flow(&self, frames: &[Frame], target: usize, source: usize, prior: &PosePrior) -> Result<FlowField>;
+}
+
+impl<E: FlowEstimator + ?Sized> FlowProvider for E {
+    fn flow(&self, frames: &[Frame], target: usize, source: usize, prior: &PosePrior) -> Result<FlowField> {
+        self.estimate(&frames[target].image, &frames[source].image, Some(prior))
+    }
+}

@@ -1,0 +1,150 @@
+//! Codecs for images, depth maps and flow fields.
+//!
+//! Every format has a bytes-level decoder/encoder, used by the REST and gRPC front ends,
+//! that returns `Result<T, String>` with a one-line message saying what is wrong, and
+//! path-level `read_*` / `write_*` wrappers that return [`crate::Result`] with the message
+//! wrapped in [`Error::file`] (a missing file reads "file not found").
+//!
+//! | module | format |
+//! | --- | --- |
+//! | [`image`] | PNG (8/16-bit) and JPEG colour images, raw RGB8/gray8 buffers |
+//! | [`depth`] | 16-bit PNG depth with a scale (KITTI x256, 7-Scenes x1000, TUM x5000) |
+//! | [`npy`] | NumPy `.npy` float maps (H, W) and flows (H, W, 2) |
+//! | [`flo`] | Middlebury `.flo` optical flow |
+//! | [`kitti_flow`] | KITTI 16-bit flow PNG with a validity channel |
+//! | [`pfm`] | grayscale PFM (Middlebury stereo disparities) |
+//! | [`viz`] | colourised depth (TURBO on inverse depth) and flow (Middlebury wheel) |
+//!
+//! Conventions shared by all codecs: rasters are row-major with row 0 at the top; depth
+//! is metres with 0 = no depth; flow is target -> source in pixels, (du, dv) = (columns,
+//! rows). Decoders reject sizes of 0 or more than [`MAX_SIDE`] pixels per side.
+
+pub mod depth;
+pub mod flo;
+pub mod image;
+pub mod kitti_flow;
+pub mod npy;
+pub mod pfm;
+pub mod viz;
+
+use std::path::Path;
+
+use ::image::{DynamicImage, EncodableLayout, ImageBuffer, ImageFormat, Pixel, PixelWithColorType};
+
+use crate::error::{Error, Result};
+
+/// The largest width or height (in pixels) any decoder accepts: 2^15.
+pub const MAX_SIDE: usize = 1 << 15;
+
+/// `Ok` when `width` x `height` is a plausible raster size (both in 1..=[`MAX_SIDE`]).
+fn check_size(width: usize, height: usize) -> Result<(), String> {
+    if (1..=MAX_SIDE).contains(&width) && (1..=MAX_SIDE).contains(&height) {
+        Ok(())
+    } else {
+        Err(format!("absurd size {width}x{height} (each side must be 1..={MAX_SIDE})"))
+    }
+}
+
+/// `Ok` when a buffer of `got` bytes holds exactly the `expected` bytes of its format.
+fn check_len(expected: usize, got: usize) -> Result<(), String> {
+    match got.cmp(&expected) {
+        std::cmp::Ordering::Less => Err(format!("truncated: expected {expected} bytes, got {got}")),
+        std::cmp::Ordering::Greater => {
+            Err(format!("{} trailing bytes: expected {expected} bytes, got {got}", got - expected))
+        }
+        std::cmp::Ordering::Equal => Ok(()),
+    }
+}
+
+/// Decodes consecutive 4-byte floats, little- or big-endian.
+fn f32s(bytes: &[u8], little_endian: bool) -> impl Iterator<Item = f32> + '_ {
+    bytes.chunks_exact(4).map(move |b| {
+        let b = [b[0], b[1], b[2], b[3]];
+        if little_endian { f32::from_le_bytes(b) } else { f32::from_be_bytes(b) }
+    })
+}
+
+/// Reads the file at `path` and decodes it; every failure becomes [`Error::file`].
+fn read_with<T>(path: &Path, decode: impl FnOnce(&[u8]) -> Result<T, String>) -> Result<T> {
+    let bytes = std::fs::read(path).map_err(|e| match e.kind() {
+        std::io::ErrorKind::NotFound => Error::file(path, "file not found"),
+        _ => Error::file(path, e),
+    })?;
+    decode(&bytes).map_err(|message| Error::file(path, message))
+}
+
+/// Writes already encoded bytes to `path` (created or truncated); every failure becomes
+/// [`Error::file`].
+fn write_with(path: &Path, encoded: Result<Vec<u8>, String>) -> Result<()> {
+    let bytes = encoded.map_err(|message| Error::file(path, message))?;
+    std::fs::write(path, bytes).map_err(|e| Error::file(path, e))
+}
+
+/// Decodes PNG bytes (any colour type and bit depth).
+fn decode_png(bytes: &[u8]) -> Result<DynamicImage, String> {
+    ::image::load_from_memory_with_format(bytes, ImageFormat::Png).map_err(|e| format!("not a valid PNG: {e}"))
+}
+
+/// Encodes `width` x `height` pixels of type `P` (row-major samples) as PNG.
+fn encode_png<P>(width: usize, height: usize, samples: Vec<P::Subpixel>) -> Result<Vec<u8>, String>
+where
+    P: Pixel + PixelWithColorType,
+    [P::Subpixel]: EncodableLayout,
+{
+    check_size(width, height)?;
+    let buffer = ImageBuffer::<P, _>::from_raw(width as u32, height as u32, samples).ok_or_else(|| {
+        format!("{width}x{height} image needs {} samples", width * height * P::CHANNEL_COUNT as usize)
+    })?;
+    let mut png = Vec::new();
+    buffer
+        .write_with_encoder(::image::codecs::png::PngEncoder::new(&mut png))
+        .map_err(|e| format!("PNG encoding failed: {e}"))?;
+    Ok(png)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sizes_outside_one_to_max_side_are_rejected() {
+        assert!(check_size(1, MAX_SIDE).is_ok());
+        assert_eq!(check_size(0, 5).unwrap_err(), "absurd size 0x5 (each side must be 1..=32768)");
+        assert!(check_size(MAX_SIDE + 1, 1).is_err());
+    }
+
+    #[test]
+    fn length_messages_say_truncated_or_trailing() {
+        assert_eq!(check_len(2457612, 100).unwrap_err(), "truncated: expected 2457612 bytes, got 100");
+        assert_eq!(check_len(10, 12).unwrap_err(), "2 trailing bytes: expected 10 bytes, got 12");
+        assert!(check_len(7, 7).is_ok());
+    }
+
+    #[test]
+    fn f32s_reads_both_byte_orders() {
+        let x = 1.5f32;
+        let le = x.to_le_bytes();
+        let be = x.to_be_bytes();
+        assert_eq!(f32s(&le, true).collect::<Vec<_>>(), [x]);
+        assert_eq!(f32s(&be, false).collect::<Vec<_>>(), [x]);
+    }
+
+    #[test]
+    fn path_wrappers_name_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let missing = dir.path().join("missing.bin");
+        let err = read_with(&missing, |b| Ok(b.len())).unwrap_err();
+        assert_eq!(err.to_string(), format!("{}: file not found", missing.display()));
+
+        let file = dir.path().join("x.bin");
+        write_with(&file, Ok(vec![1, 2, 3])).unwrap();
+        assert_eq!(read_with(&file, |b| Ok(b.to_vec())).unwrap(), [1, 2, 3]);
+        let err = read_with(&file, |_| Err::<(), _>("bad".to_string())).unwrap_err();
+        assert_eq!(err.to_string(), format!("{}: bad", file.display()));
+
+        let err = write_with(&dir.path().join("no/such/dir.bin"), Ok(vec![])).unwrap_err();
+        assert!(err.to_string().contains("dir.bin: "), "{err}");
+        let err = write_with(&file, Err("cannot encode".into())).unwrap_err();
+        assert_eq!(err.to_string(), format!("{}: cannot encode", file.display()));
+    }
+}

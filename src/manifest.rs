@@ -1,0 +1,113 @@
+//! The window manifest: a JSON file naming a window's frames (image file, intrinsics,
+//! pose), the targets and the options, with paths relative to the manifest. Its schema
+//! is `schemas/window.schema.json`.
+//!
+//! ```json
+//! {"frames": [{"name": "000", "image": "img/000.png",
+//!              "intrinsics": {"fx": 721.5, "fy": 721.5, "cx": 609.6, "cy": 172.9},
+//!              "c2w": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}],
+//!  "targets": ["000"],
+//!  "options": {"min_baseline_m": 0.8, "sigma": 20.0, "refine": true}}
+//! ```
+//!
+//! A frame gives its pose either as `c2w` (camera-to-world, X_world = T X_cam) or as
+//! `w2c`. `targets` is optional (default: every frame with a source).
+
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+
+use crate::camera::{Intrinsics, PoseConvention, pose_from_rows, to_camera_to_world};
+use crate::error::{Error, Result};
+use crate::io::image::read_image;
+use crate::pipeline::{Frame, Options};
+
+/// A loaded window: frames with decoded images, target indices and options.
+#[derive(Debug, Clone)]
+pub struct Window {
+    pub frames: Vec<Frame>,
+    pub targets: Option<Vec<usize>>,
+    pub options: Options,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ManifestFile {
+    frames: Vec<FrameEntry>,
+    #[serde(default)]
+    targets: Option<Vec<String>>,
+    #[serde(default)]
+    options: Options,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FrameEntry {
+    name: String,
+    image: PathBuf,
+    intrinsics: Intrinsics,
+    #[serde(default)]
+    c2w: Option<[[f64; 4]; 4]>,
+    #[serde(default)]
+    w2c: Option<[[f64; 4]; 4]>,
+}
+
+/// Reads and validates a manifest and decodes its images. Every error names the file
+/// and, inside the manifest, the field.
+pub fn load_window(path: &Path) -> Result<Window> {
+    let bytes = std::fs::read(path).map_err(|e| match e.kind() {
+        std::io::ErrorKind::NotFound => Error::file(path, "file not found"),
+        _ => Error::file(path, e),
+    })?;
+    let manifest: ManifestFile = serde_path_to_error::deserialize(&mut serde_json::Deserializer::from_slice(&bytes))
+        .map_err(|e| Error::file(path, describe_json_error(&e)))?;
+    let base = path.parent().unwrap_or(Path::new("."));
+    let in_manifest = |e: Error| match e {
+        Error::InvalidInput { field, message } => Error::file(path, format!("{field}: {message}")),
+        other => other,
+    };
+    let frames = manifest
+        .frames
+        .iter()
+        .enumerate()
+        .map(|(i, f)| {
+            let field = |name: &str| format!("frames[{i}].{name}");
+            let (rows, convention, key) = match (f.c2w, f.w2c) {
+                (Some(m), None) => (m, PoseConvention::CameraToWorld, "c2w"),
+                (None, Some(m)) => (m, PoseConvention::WorldToCamera, "w2c"),
+                (None, None) => return Err(Error::invalid(field("c2w"), "missing: give the pose as c2w or w2c")),
+                (Some(_), Some(_)) => return Err(Error::invalid(field("c2w"), "give the pose as c2w or w2c, not both")),
+            };
+            let pose = pose_from_rows(&rows, &field(key))?;
+            let image = read_image(base.join(&f.image))?;
+            Ok(Frame { name: f.name.clone(), image, intrinsics: f.intrinsics, c2w: to_camera_to_world(pose, convention) })
+        })
+        .collect::<Result<Vec<_>>>()
+        .map_err(in_manifest)?;
+    let targets = manifest
+        .targets
+        .map(|names| {
+            names
+                .iter()
+                .enumerate()
+                .map(|(i, name)| {
+                    frames.iter().position(|f| &f.name == name).ok_or_else(|| {
+                        Error::file(path, format!("targets[{i}]: no frame is named '{name}'"))
+                    })
+                })
+                .collect::<Result<Vec<_>>>()
+        })
+        .transpose()?;
+    Ok(Window { frames, targets, options: manifest.options })
+}
+
+/// "frames[2].intrinsics: unknown field `fz`, expected one of ... at line 4 column 9".
+fn describe_json_error(e: &serde_path_to_error::Error<serde_json::Error>) -> String {
+    let path = e.path().to_string();
+    let inner = e.inner();
+    if inner.is_syntax() || inner.is_eof() || path == "." {
+        format!("invalid JSON: {inner}")
+    } else {
+        format!("{path}: {inner}")
+    }
+}

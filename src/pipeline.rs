@@ -1,0 +1,266 @@
+//! A window of frames in, per-target depth and confidence out: the one entry point the
+//! front ends (CLI, REST, gRPC) call.
+//!
+//! For each target: pick sources by baseline ([`crate::select`]), get the flow
+//! target -> source ([`FlowProvider`]), refine each relative pose ([`crate::refine`]),
+//! compute the flow-to-depth proposals ([`crate::proposal`]) and fuse them
+//! ([`crate::fusion`]).
+
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+
+use crate::camera::{Intrinsics, Pose, centre, relative_pose};
+use crate::error::{Error, Result};
+use crate::flow::{FlowProvider, PosePrior};
+use crate::fusion::{self, FusionMode};
+use crate::grid::{FlowField, RgbImage, ScalarMap};
+use crate::proposal::{Proposal, TwoView, default_sigma, flow_to_depth};
+use crate::refine::{RefineOptions, Refinement, refine_pose};
+use crate::select::{ScenePreset, Sources, select_sources};
+
+/// One frame of a window: its image, intrinsics and camera-to-world pose.
+#[derive(Debug, Clone)]
+pub struct Frame {
+    pub name: String,
+    pub image: RgbImage,
+    pub intrinsics: Intrinsics,
+    pub c2w: Pose,
+}
+
+/// Per-request knobs.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Options {
+    /// Source-selection threshold T in metres (overrides `scene`).
+    pub min_baseline_m: Option<f64>,
+    /// The paper's threshold by scene: outdoor 0.8 m, indoor 0.12 m.
+    pub scene: ScenePreset,
+    /// Confidence scale in pixels at the target's own width; default 20 * width / 1242.
+    pub sigma: Option<f64>,
+    /// Refine each relative pose before computing its proposal (paper eq. 4).
+    pub refine: bool,
+    pub refine_options: RefineOptions,
+    pub fusion: FusionMode,
+}
+
+impl Default for Options {
+    fn default() -> Self {
+        Options {
+            min_baseline_m: None,
+            scene: ScenePreset::Outdoor,
+            sigma: None,
+            refine: true,
+            refine_options: RefineOptions::default(),
+            fusion: FusionMode::default(),
+        }
+    }
+}
+
+impl Options {
+    pub fn threshold_m(&self) -> f64 {
+        self.min_baseline_m.unwrap_or_else(|| self.scene.min_baseline_m())
+    }
+
+    fn validate(&self) -> Result<()> {
+        if let Some(t) = self.min_baseline_m {
+            if !(t.is_finite() && t >= 0.0) {
+                return Err(Error::invalid("options.min_baseline_m", format!("must be a finite number >= 0, got {t}")));
+            }
+        }
+        if let Some(s) = self.sigma {
+            if !(s.is_finite() && s > 0.0) {
+                return Err(Error::invalid("options.sigma", format!("must be a finite number > 0, got {s}")));
+            }
+        }
+        let r = &self.refine_options;
+        if r.max_pixels == 0 || r.max_rounds == 0 || r.max_iterations == 0 {
+            return Err(Error::invalid("options.refine_options", "max_pixels, max_rounds and max_iterations must be >= 1"));
+        }
+        Ok(())
+    }
+}
+
+/// Which side of the target a source lies on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Direction {
+    Back,
+    Fwd,
+}
+
+/// What happened with one source of a target.
+#[derive(Debug, Clone)]
+pub struct SourceResult {
+    pub index: usize,
+    pub direction: Direction,
+    pub baseline_m: f64,
+    /// T_ts from the window's poses.
+    pub t_ts_initial: Pose,
+    /// T_ts the proposal was computed with (the refined one when refining).
+    pub t_ts: Pose,
+    pub refinement: Option<Refinement>,
+    /// Fraction of target pixels with a valid (d* > 0) proposal.
+    pub valid_fraction: f64,
+}
+
+/// Wall-clock time per stage, milliseconds, summed over a target's sources.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct Timings {
+    pub flow_ms: f64,
+    pub refine_ms: f64,
+    pub proposal_ms: f64,
+    pub fusion_ms: f64,
+    pub total_ms: f64,
+}
+
+/// Depth and confidence for one target frame.
+#[derive(Debug, Clone)]
+pub struct TargetResult {
+    pub index: usize,
+    pub depth: ScalarMap,
+    pub confidence: ScalarMap,
+    pub sources: Vec<SourceResult>,
+    /// Sigma used for the confidences, pixels.
+    pub sigma: f64,
+    pub timings: Timings,
+}
+
+/// Checks a window: at least one frame, unique names, valid intrinsics and images.
+pub fn validate_window(frames: &[Frame]) -> Result<()> {
+    if frames.is_empty() {
+        return Err(Error::invalid("frames", "the window has no frames"));
+    }
+    for (i, f) in frames.iter().enumerate() {
+        f.intrinsics.validate(&format!("frames[{i}].intrinsics"))?;
+        if f.image.is_empty() {
+            return Err(Error::invalid(format!("frames[{i}].image"), "image is empty"));
+        }
+        if let Some(j) = frames[..i].iter().position(|g| g.name == f.name) {
+            return Err(Error::invalid(format!("frames[{i}].name"), format!("'{}' is also the name of frames[{j}]", f.name)));
+        }
+    }
+    Ok(())
+}
+
+/// The sources of each target (default targets: every frame that has a source), or an
+/// error naming a target without one.
+pub fn plan(frames: &[Frame], targets: Option<&[usize]>, options: &Options) -> Result<Vec<(usize, Sources)>> {
+    validate_window(frames)?;
+    options.validate()?;
+    let centres: Vec<_> = frames.iter().map(|f| centre(&f.c2w)).collect();
+    let threshold = options.threshold_m();
+    let Some(targets) = targets else {
+        let all: Vec<_> = (0..frames.len())
+            .map(|t| (t, select_sources(&centres, t, threshold)))
+            .filter(|(_, s)| !s.is_empty())
+            .collect();
+        if all.is_empty() {
+            return Err(Error::invalid(
+                "frames",
+                format!("no frame has a source: no two cameras of the window are more than {threshold} m apart"),
+            ));
+        }
+        return Ok(all);
+    };
+    if targets.is_empty() {
+        return Err(Error::invalid("targets", "the list of targets is empty"));
+    }
+    targets
+        .iter()
+        .enumerate()
+        .map(|(i, &t)| {
+            if t >= frames.len() {
+                return Err(Error::invalid(format!("targets[{i}]"), format!("frame {t} is out of range (the window has {} frames)", frames.len())));
+            }
+            if targets[..i].contains(&t) {
+                return Err(Error::invalid(format!("targets[{i}]"), format!("frame '{}' is listed twice", frames[t].name)));
+            }
+            let sources = select_sources(&centres, t, threshold);
+            if sources.is_empty() {
+                let farthest = centres.iter().map(|c| (c - centres[t]).norm()).fold(0.0f64, f64::max);
+                return Err(Error::invalid(
+                    format!("targets[{i}]"),
+                    format!(
+                        "frame '{}' has no source: no camera of the window is more than {threshold} m from it (the farthest is {farthest:.3} m)",
+                        frames[t].name
+                    ),
+                ));
+            }
+            Ok((t, sources))
+        })
+        .collect()
+}
+
+/// Runs the pipeline on every planned target.
+pub fn estimate(frames: &[Frame], targets: Option<&[usize]>, options: &Options, flows: &dyn FlowProvider) -> Result<Vec<TargetResult>> {
+    plan(frames, targets, options)?
+        .into_iter()
+        .map(|(target, sources)| estimate_target(frames, target, sources, options, flows))
+        .collect()
+}
+
+fn estimate_target(frames: &[Frame], target: usize, sources: Sources, options: &Options, flows: &dyn FlowProvider) -> Result<TargetResult> {
+    let started = Instant::now();
+    let tf = &frames[target];
+    let (w, h) = (tf.image.width, tf.image.height);
+    let sigma = options.sigma.unwrap_or_else(|| default_sigma(w));
+    let mut timings = Timings::default();
+    let mut proposals = Vec::new();
+    let mut results = Vec::new();
+    for (source, direction) in sources.back.map(|s| (s, Direction::Back)).into_iter().chain(sources.fwd.map(|s| (s, Direction::Fwd))) {
+        let sf = &frames[source];
+        let t_ts_initial = relative_pose(&tf.c2w, &sf.c2w);
+        let prior = PosePrior { k_target: tf.intrinsics, k_source: sf.intrinsics, t_ts: t_ts_initial };
+        let clock = Instant::now();
+        let flow = flows.flow(frames, target, source, &prior)?;
+        check_flow(&flow, tf, sf)?;
+        timings.flow_ms += ms(clock);
+        let clock = Instant::now();
+        let refinement = if options.refine {
+            Some(refine_pose(&flow, &tf.intrinsics, &sf.intrinsics, &t_ts_initial, sigma, &options.refine_options)?)
+        } else {
+            None
+        };
+        timings.refine_ms += ms(clock);
+        let t_ts = refinement.map_or(t_ts_initial, |r| r.t_ts);
+        let clock = Instant::now();
+        let proposal = flow_to_depth(&flow, &TwoView { k_target: &tf.intrinsics, k_source: &sf.intrinsics, t_ts: &t_ts }, sigma);
+        timings.proposal_ms += ms(clock);
+        let valid = proposal.depth.data.iter().filter(|&&d| d > 0.0).count();
+        results.push(SourceResult {
+            index: source,
+            direction,
+            baseline_m: (centre(&sf.c2w) - centre(&tf.c2w)).norm(),
+            t_ts_initial,
+            t_ts,
+            refinement,
+            valid_fraction: valid as f64 / (w * h).max(1) as f64,
+        });
+        proposals.push(proposal);
+    }
+    let clock = Instant::now();
+    let Proposal { depth, confidence } = fusion::fuse(options.fusion, &proposals);
+    timings.fusion_ms = ms(clock);
+    timings.total_ms = ms(started);
+    Ok(TargetResult { index: target, depth, confidence, sources: results, sigma, timings })
+}
+
+/// A flow must have the target's size and finite values.
+fn check_flow(flow: &FlowField, target: &Frame, source: &Frame) -> Result<()> {
+    let field = format!("flow[{} -> {}]", target.name, source.name);
+    if !flow.same_size(&target.image) {
+        return Err(Error::invalid(
+            field,
+            format!("flow is {}x{} but frame '{}' is {}x{}", flow.width, flow.height, target.name, target.image.width, target.image.height),
+        ));
+    }
+    if let Some(i) = flow.data.iter().position(|uv| !(uv[0].is_finite() && uv[1].is_finite())) {
+        return Err(Error::invalid(field, format!("flow at row {}, column {} is not finite", i / flow.width, i % flow.width)));
+    }
+    Ok(())
+}
+
+fn ms(since: Instant) -> f64 {
+    since.elapsed().as_secs_f64() * 1e3
+}

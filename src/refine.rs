@@ -1,0 +1,262 @@
+//! Camera pose refinement (paper sec. III-B, eq. 4): maximise the summed confidence
+//! L(T_ts) = sum_{p : d*(p) > 0} C(p) of the flow-to-depth layer over the relative pose.
+//!
+//! The objective is invariant to the scale of the translation (scaling t scales d* and
+//! leaves eps unchanged), so |t| is kept from the initial pose and the search runs over
+//! rotation and translation direction only: five parameters of a local perturbation
+//! `R = Exp([w]) R0`, `t = |t0| (t0^ + b1 e1 + b2 e2) / |t0^ + b1 e1 + b2 e2|` with
+//! e1, e2 spanning the plane orthogonal to t0. The paper bounds the rotation with
+//! L-BFGS-B; around the current pose no bounds are needed, so this is argmin's L-BFGS
+//! (More-Thuente line search) with exact gradients, restarted from its own result
+//! while the objective improves.
+
+use std::sync::Mutex;
+
+use argmin::core::{CostFunction, Executor, Gradient, State};
+use argmin::solver::linesearch::MoreThuenteLineSearch;
+use argmin::solver::quasinewton::LBFGS;
+use nalgebra::{Matrix3, Rotation3, Translation3, Vector3};
+use serde::{Deserialize, Serialize};
+
+use crate::camera::{Intrinsics, Pose};
+use crate::error::{Error, Result};
+use crate::grid::FlowField;
+use crate::proposal::{PixelSample, Sampling, TwoView, objective, objective_gradient};
+
+/// Knobs of the refinement.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RefineOptions {
+    /// Pixels the objective sums over: the image is subsampled on a regular grid down to
+    /// at most this many.
+    pub max_pixels: usize,
+    /// L-BFGS runs (each restarted from the last result) before giving up improving.
+    pub max_rounds: usize,
+    /// Iterations per L-BFGS run.
+    pub max_iterations: u64,
+}
+
+impl Default for RefineOptions {
+    fn default() -> Self {
+        RefineOptions { max_pixels: 16_384, max_rounds: 6, max_iterations: 60 }
+    }
+}
+
+/// The refined pose and how the refinement went. Objectives are the mean confidence over
+/// the sampled pixels (L / number of sampled pixels), in [0, 1].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Refinement {
+    pub t_ts: Pose,
+    pub objective_before: f64,
+    pub objective_after: f64,
+    /// L-BFGS iterations over all rounds.
+    pub iterations: u64,
+    /// Objective-and-gradient evaluations over all rounds.
+    pub evaluations: u64,
+    pub rounds: usize,
+    pub sampled_pixels: usize,
+}
+
+/// Refines T_ts (target -> source) by maximising the summed confidence of the
+/// flow-to-depth layer for `flow` (paper eq. 4).
+pub fn refine_pose(
+    flow: &FlowField,
+    k_target: &Intrinsics,
+    k_source: &Intrinsics,
+    initial: &Pose,
+    sigma: f64,
+    options: &RefineOptions,
+) -> Result<Refinement> {
+    let t_norm = initial.translation.vector.norm();
+    if !(t_norm > 1e-12) {
+        return Err(Error::invalid("pose", "cannot refine a relative pose with no translation (zero baseline)"));
+    }
+    let pixels = PixelSample::new(flow, Sampling::at_most(flow.width, flow.height, options.max_pixels));
+    let sampled_pixels = pixels.len().max(1);
+    let mean_objective =
+        |pose: &Pose| objective(&pixels, &TwoView { k_target, k_source, t_ts: pose }, sigma) / sampled_pixels as f64;
+    let before = mean_objective(initial);
+    let mut result = Refinement {
+        t_ts: *initial,
+        objective_before: before,
+        objective_after: before,
+        iterations: 0,
+        evaluations: 0,
+        rounds: 0,
+        sampled_pixels,
+    };
+    while result.rounds < options.max_rounds {
+        let problem = PoseProblem::new(&pixels, k_target, k_source, result.t_ts, sigma);
+        let solver = LBFGS::new(MoreThuenteLineSearch::new(), 7)
+            .with_tolerance_grad(1e-8)
+            .and_then(|s| s.with_tolerance_cost(1e-9))
+            .map_err(|e| Error::Internal(format!("L-BFGS set-up: {e}")))?;
+        // A failed line search (e.g. at the kink of |e| at the optimum) ends the round;
+        // the best point evaluated so far is kept either way.
+        let run = Executor::new(ProblemRef(&problem), solver)
+            .configure(|state| state.param(vec![0.0; 5]).max_iters(options.max_iterations))
+            .run();
+        result.rounds += 1;
+        result.iterations += run.as_ref().map_or(0, |r| r.state().get_iter());
+        let best = problem.best.into_inner().unwrap_or_else(|e| e.into_inner());
+        result.evaluations += best.evaluations;
+        let Some((y, _)) = best.point else { break };
+        let candidate = problem_pose(&result.t_ts, &y, t_norm);
+        let value = mean_objective(&candidate);
+        if value <= result.objective_after + 1e-9 {
+            break;
+        }
+        result.t_ts = candidate;
+        result.objective_after = value;
+    }
+    Ok(result)
+}
+
+/// The pose at parameters y = (w, b) around `base`.
+fn problem_pose(base: &Pose, y: &[f64], t_norm: f64) -> Pose {
+    let rotation = Rotation3::new(Vector3::new(y[0], y[1], y[2])) * base.rotation;
+    let (dir, e1, e2) = direction_frame(&base.translation.vector);
+    let u = dir + e1 * y[3] + e2 * y[4];
+    Pose::from_parts(Translation3::from(u * (t_norm / u.norm())), rotation)
+}
+
+/// Unit translation direction and two unit vectors completing an orthonormal frame.
+fn direction_frame(t: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>, Vector3<f64>) {
+    let dir = t.normalize();
+    let least_aligned = (0..3).min_by(|&i, &j| dir[i].abs().total_cmp(&dir[j].abs())).unwrap_or(0);
+    let e1 = dir.cross(&Vector3::ith(least_aligned, 1.0)).normalize();
+    (dir, e1, dir.cross(&e1))
+}
+
+/// Left Jacobian of SO(3): Exp(w + dw) = Exp(J(w) dw) Exp(w) to first order.
+fn left_jacobian(w: &Vector3<f64>) -> Matrix3<f64> {
+    let theta = w.norm();
+    let k = w.cross_matrix();
+    let (a, b) = if theta < 1e-5 {
+        (0.5 - theta * theta / 24.0, 1.0 / 6.0 - theta * theta / 120.0)
+    } else {
+        ((1.0 - theta.cos()) / (theta * theta), (theta - theta.sin()) / (theta * theta * theta))
+    };
+    Matrix3::identity() + k * a + k * k * b
+}
+
+struct PoseProblem<'a> {
+    pixels: &'a PixelSample,
+    k_target: &'a Intrinsics,
+    k_source: &'a Intrinsics,
+    base: Pose,
+    t_norm: f64,
+    sigma: f64,
+    inv_pixels: f64,
+    best: Mutex<Evaluations>,
+}
+
+#[derive(Default)]
+struct Evaluations {
+    /// The last point evaluated with its cost and gradient (line searches ask for both).
+    last: Option<(Vec<f64>, f64, Vec<f64>)>,
+    /// The lowest-cost point evaluated: (parameters, cost).
+    point: Option<(Vec<f64>, f64)>,
+    evaluations: u64,
+}
+
+impl<'a> PoseProblem<'a> {
+    fn new(pixels: &'a PixelSample, k_target: &'a Intrinsics, k_source: &'a Intrinsics, base: Pose, sigma: f64) -> Self {
+        PoseProblem {
+            pixels,
+            k_target,
+            k_source,
+            base,
+            t_norm: base.translation.vector.norm(),
+            sigma,
+            inv_pixels: 1.0 / pixels.len().max(1) as f64,
+            best: Mutex::new(Evaluations::default()),
+        }
+    }
+
+    /// Cost -L / n and its gradient at y (cached: the line search asks for both).
+    fn evaluate(&self, y: &[f64]) -> (f64, Vec<f64>) {
+        let mut book = self.best.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some((ly, cost, grad)) = &book.last {
+            if ly.as_slice() == y {
+                return (*cost, grad.clone());
+            }
+        }
+        let pose = problem_pose(&self.base, y, self.t_norm);
+        let view = TwoView { k_target: self.k_target, k_source: self.k_source, t_ts: &pose };
+        let og = objective_gradient(self.pixels, &view, self.sigma);
+        let cost = -og.value * self.inv_pixels;
+        // Rotation: chain the left-perturbation gradient through Exp.
+        let w = Vector3::new(y[0], y[1], y[2]);
+        let g_w = left_jacobian(&w).transpose() * og.grad_rotation;
+        // Direction: t = |t0| u / |u|, dt/du = |t0| (I - u^ u^T) / |u|.
+        let (dir, e1, e2) = direction_frame(&self.base.translation.vector);
+        let u = dir + e1 * y[3] + e2 * y[4];
+        let un = u.norm();
+        let uh = u / un;
+        let g_u = (og.grad_translation - uh * uh.dot(&og.grad_translation)) * (self.t_norm / un);
+        let grad: Vec<f64> =
+            [g_w.x, g_w.y, g_w.z, g_u.dot(&e1), g_u.dot(&e2)].iter().map(|g| -g * self.inv_pixels).collect();
+        book.evaluations += 1;
+        if book.point.as_ref().is_none_or(|(_, c)| cost < *c) {
+            book.point = Some((y.to_vec(), cost));
+        }
+        book.last = Some((y.to_vec(), cost, grad.clone()));
+        (cost, grad)
+    }
+}
+
+/// argmin takes its problem by value; this lends it ours so the evaluation book survives.
+struct ProblemRef<'p, 'a>(&'p PoseProblem<'a>);
+
+impl CostFunction for ProblemRef<'_, '_> {
+    type Param = Vec<f64>;
+    type Output = f64;
+
+    fn cost(&self, y: &Self::Param) -> std::result::Result<f64, argmin::core::Error> {
+        Ok(self.0.evaluate(y).0)
+    }
+}
+
+impl Gradient for ProblemRef<'_, '_> {
+    type Param = Vec<f64>;
+    type Gradient = Vec<f64>;
+
+    fn gradient(&self, y: &Self::Param) -> std::result::Result<Vec<f64>, argmin::core::Error> {
+        Ok(self.0.evaluate(y).1)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn left_jacobian_matches_the_exponential() {
+        let w = Vector3::new(0.3, -0.2, 0.5);
+        let dw = Vector3::new(1e-7, -2e-7, 0.5e-7);
+        let lhs = Rotation3::new(w + dw);
+        let rhs = Rotation3::new(left_jacobian(&w) * dw) * Rotation3::new(w);
+        assert!((lhs.matrix() - rhs.matrix()).abs().max() < 1e-13);
+        let small = Vector3::new(1e-7, 0.0, 0.0);
+        assert!((left_jacobian(&small) - Matrix3::identity()).abs().max() < 1e-7);
+    }
+
+    #[test]
+    fn parameters_keep_the_translation_norm() {
+        let base = Pose::new(Vector3::new(0.1, -0.2, 1.5), Vector3::new(0.01, 0.02, 0.03));
+        let n = base.translation.vector.norm();
+        let p = problem_pose(&base, &[0.0, 0.0, 0.0, 0.3, -0.1], n);
+        assert!((p.translation.vector.norm() - n).abs() < 1e-12);
+        let same = problem_pose(&base, &[0.0; 5], n);
+        assert!((same.to_homogeneous() - base.to_homogeneous()).abs().max() < 1e-15);
+    }
+
+    #[test]
+    fn zero_baseline_is_an_error() {
+        let k = Intrinsics { fx: 100.0, fy: 100.0, cx: 2.0, cy: 2.0 };
+        let flow = crate::grid::Grid::filled(4, 4, [0.0f32, 0.0]);
+        let e = refine_pose(&flow, &k, &k, &Pose::identity(), 1.0, &RefineOptions::default()).unwrap_err();
+        assert!(e.to_string().contains("zero baseline"));
+    }
+}
