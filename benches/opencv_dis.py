@@ -3,9 +3,10 @@
 
 For each pair NAME=TARGET,SOURCE and each DIS preset, computes the flow target -> source
 on grey images with cv2.DISOpticalFlow (Kroeger et al., ECCV 2016), writes it to
-OUT/NAME.PRESET.flo and the median wall time of REPS runs (after WARMUP runs) to
-OUT/timings.json as {"NAME": {"PRESET": milliseconds}}. Accuracy is scored by the Rust
-side, with the same code as the built-in flow.
+OUT/NAME.PRESET.flo and the wall times of REPS runs (after WARMUP runs) to
+OUT/timings.json: "times_ms" {"NAME": {"PRESET": [milliseconds, ...]}} and their
+"median_ms". Accuracy is scored by the Rust side, with the same code as the built-in
+flow.
 """
 
 import argparse
@@ -53,12 +54,12 @@ def main():
 
     cv2.setNumThreads(args.threads)
     os.makedirs(args.out, exist_ok=True)
-    timings = {}
+    timings, medians = {}, {}
     for spec in args.pairs:
         name, paths = spec.split("=", 1)
         target_path, source_path = paths.split(",", 1)
         target, source = read_grey(target_path), read_grey(source_path)
-        timings[name] = {}
+        timings[name], medians[name] = {}, {}
         for preset in args.presets.split(","):
             dis = cv2.DISOpticalFlow_create(PRESETS[preset])
             flow = None
@@ -70,9 +71,14 @@ def main():
                 flow = dis.calc(target, source, None)
                 times.append((time.perf_counter() - t0) * 1e3)
             write_flo(os.path.join(args.out, f"{name}.{preset}.flo"), flow)
-            timings[name][preset] = statistics.median(times)
+            timings[name][preset] = times
+            medians[name][preset] = statistics.median(times)
     with open(os.path.join(args.out, "timings.json"), "w") as f:
-        json.dump({"threads": args.threads, "reps": args.reps, "opencv": cv2.__version__, "median_ms": timings}, f, indent=1)
+        json.dump(
+            {"threads": args.threads, "reps": args.reps, "opencv": cv2.__version__, "times_ms": timings, "median_ms": medians},
+            f,
+            indent=1,
+        )
 
 
 if __name__ == "__main__":

@@ -14,6 +14,7 @@ pub mod fusion;
 pub mod grid;
 pub mod io;
 pub mod manifest;
+pub mod onnx_runtime;
 pub mod outputs;
 pub mod pipeline;
 pub mod proposal;

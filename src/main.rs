@@ -3,10 +3,14 @@
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use clap::{Parser, Subcommand};
+use clap::{Args, Parser, Subcommand, ValueEnum};
 use flowdepth::error::Error;
-use flowdepth::flow::FlowProvider;
+use flowdepth::flow::{FlowEstimator, FlowProvider};
+use flowdepth::io::image::{read_image, write_png_rgb};
+use flowdepth::io::viz::flow_to_rgb;
+use flowdepth::io::write_flow;
 use flowdepth::flow::builtin::{BuiltinFlow, Preset};
+use flowdepth::flow::onnx::{OnnxFlow, OnnxFlowOptions};
 use flowdepth::flow::supplied::FlowDir;
 use flowdepth::fusion::FusionMode;
 use flowdepth::{bench, manifest, outputs, pipeline};
@@ -31,22 +35,70 @@ enum Command {
         /// Output folder (created; existing files of the same names are replaced).
         #[arg(long, env = "FLOWDEPTH_OUT")]
         out: PathBuf,
-        /// Folder of client-supplied flows, `<target>_<source>.flo` or `.npy`; without it
-        /// the built-in flow runs.
+        /// Folder of client-supplied flows, `<target>_<source>.flo`, `.npy` or `.png`
+        /// (KITTI); without it the flow backend runs.
         #[arg(long, env = "FLOWDEPTH_FLOW_DIR")]
         flow_dir: Option<PathBuf>,
-        /// Preset of the built-in flow: fast, medium or accurate.
-        #[arg(long, env = "FLOWDEPTH_FLOW_PRESET", default_value = "medium")]
-        flow_preset: Preset,
+        #[command(flatten)]
+        flow: FlowArgs,
         /// How the proposals are fused: `none` keeps the most confident proposal per pixel.
         #[arg(long, env = "FLOWDEPTH_FUSION", default_value = "none", value_parser = parse_enum::<FusionMode>)]
         fusion: FusionMode,
+    },
+    /// Optical flow from image A (target) to image B (source).
+    Flow {
+        a: PathBuf,
+        b: PathBuf,
+        /// Output flow file: .flo, .npy (float32 H x W x 2) or .png (KITTI 16-bit).
+        #[arg(long)]
+        out: PathBuf,
+        /// Also write a Middlebury colour-wheel picture of the flow here (PNG).
+        #[arg(long)]
+        viz: Option<PathBuf>,
+        #[command(flatten)]
+        flow: FlowArgs,
     },
     /// Benchmarks that print a table.
     Bench {
         #[command(subcommand)]
         which: BenchCommand,
     },
+}
+
+/// Which optical flow runs, and how.
+#[derive(Args)]
+struct FlowArgs {
+    /// Flow backend: `builtin` (pure-Rust DIS) or `onnx` (the model of --flow-model).
+    #[arg(long = "flow", env = "FLOWDEPTH_FLOW", default_value = "builtin")]
+    backend: FlowBackend,
+    /// Preset of the built-in flow: fast, medium or accurate.
+    #[arg(long, env = "FLOWDEPTH_FLOW_PRESET", default_value = "medium")]
+    flow_preset: Preset,
+    /// ONNX flow model (with its sidecar `<model>.json`) for `--flow onnx`.
+    #[arg(long, env = "FLOWDEPTH_FLOW_MODEL")]
+    flow_model: Option<PathBuf>,
+    /// The ONNX Runtime library (default: found under .deps/onnxruntime, see README).
+    #[arg(long, env = "FLOWDEPTH_ONNXRUNTIME_LIB")]
+    onnxruntime_lib: Option<PathBuf>,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum FlowBackend {
+    Builtin,
+    Onnx,
+}
+
+impl FlowArgs {
+    fn estimator(&self, threads: usize) -> flowdepth::Result<Box<dyn FlowEstimator>> {
+        Ok(match self.backend {
+            FlowBackend::Builtin => Box::new(BuiltinFlow::new(self.flow_preset)),
+            FlowBackend::Onnx => {
+                let model = self.flow_model.as_ref().ok_or_else(|| Error::invalid("--flow-model", "--flow onnx needs a model file"))?;
+                let options = OnnxFlowOptions { intra_threads: threads, onnxruntime_lib: self.onnxruntime_lib.clone(), ..OnnxFlowOptions::default() };
+                Box::new(OnnxFlow::load(model, &options)?)
+            }
+        })
+    }
 }
 
 #[derive(Subcommand)]
@@ -56,6 +108,25 @@ enum BenchCommand {
         /// Repetitions per stage (the table reports the median).
         #[arg(long, default_value_t = 25)]
         runs: usize,
+    },
+    /// The built-in flow presets against OpenCV DIS on real pairs (EPE, Fl-all, time).
+    Flow {
+        /// The shared data folder.
+        #[arg(long, env = "FLOWDEPTH_DATA", default_value = "../shared/data")]
+        data: PathBuf,
+        /// Timed runs per method (the table reports the median).
+        #[arg(long, default_value_t = 10)]
+        runs: usize,
+    },
+    /// Flow-to-depth proposals from the built-in flow on real stereo pairs, KITTI pose
+    /// refinement and 7-Scenes pairs (against OpenCV DIS MEDIUM).
+    Depth {
+        /// The shared data folder.
+        #[arg(long, env = "FLOWDEPTH_DATA", default_value = "../shared/data")]
+        data: PathBuf,
+        /// fast, medium or accurate.
+        #[arg(long, default_value = "medium")]
+        preset: Preset,
     },
 }
 
@@ -72,17 +143,19 @@ fn main() -> ExitCode {
         return ExitCode::FAILURE;
     }
     let result = match cli.command {
-        Command::Estimate { window, out, flow_dir, flow_preset, fusion } => {
-            let builtin = BuiltinFlow::new(flow_preset);
-            let supplied = flow_dir.map(|dir| FlowDir { dir });
-            let flows: &dyn FlowProvider = match &supplied {
-                Some(dir) => dir,
-                None => &builtin,
-            };
-            estimate(&window, &out, flows, fusion)
+        Command::Estimate { window, out, flow_dir, flow, fusion } => match flow_dir {
+            Some(dir) => estimate(&window, &out, &FlowDir { dir }, fusion),
+            None => flow.estimator(threads).and_then(|e| estimate(&window, &out, &e, fusion)),
+        },
+        Command::Flow { a, b, out, viz, flow: args } => {
+            args.estimator(threads).and_then(|e| flow(&a, &b, &out, viz.as_deref(), &e))
         }
         Command::Bench { which: BenchCommand::Geometry { runs } } => {
             bench::geometry::run(threads, runs).map(|report| print!("{report}"))
+        }
+        Command::Bench { which: BenchCommand::Flow { data, runs } } => bench::flow::run(&data, threads, runs).map(|_| ()),
+        Command::Bench { which: BenchCommand::Depth { data, preset } } => {
+            bench::depth::run(&data, &BuiltinFlow::new(preset), threads).map(|report| print!("{report}"))
         }
     };
     match result {
@@ -105,4 +178,11 @@ fn estimate(window_path: &Path, out: &Path, flows: &dyn FlowProvider, fusion: Fu
     let results = pipeline::estimate(&window.frames, window.targets.as_deref(), &window.options, flows)
         .map_err(in_manifest)?;
     outputs::write_results(out, &window.frames, &results, &window.options)
+}
+
+fn flow(a: &Path, b: &Path, out: &Path, viz: Option<&Path>, estimator: &dyn FlowEstimator) -> flowdepth::Result<()> {
+    let (target, source) = (read_image(a)?, read_image(b)?);
+    let field = estimator.estimate(&target, &source, None)?;
+    write_flow(out, &field)?;
+    viz.map_or(Ok(()), |path| write_png_rgb(path, &flow_to_rgb(&field, None)))
 }

@@ -240,7 +240,7 @@ fn estimate_target(frames: &[Frame], target: usize, sources: Sources, options: &
         proposals.push(proposal);
     }
     let clock = Instant::now();
-    let Proposal { depth, confidence } = fusion::fuse(options.fusion, &proposals);
+    let Proposal { depth, confidence } = fusion::fuse(options.fusion, &tf.image, &proposals);
     timings.fusion_ms = ms(clock);
     timings.total_ms = ms(started);
     Ok(TargetResult { index: target, depth, confidence, sources: results, sigma, timings })
@@ -256,7 +256,10 @@ fn check_flow(flow: &FlowField, target: &Frame, source: &Frame) -> Result<()> {
         ));
     }
     if let Some(i) = flow.data.iter().position(|uv| !(uv[0].is_finite() && uv[1].is_finite())) {
-        return Err(Error::invalid(field, format!("flow at row {}, column {} is not finite", i / flow.width, i % flow.width)));
+        return Err(Error::invalid(
+            field,
+            format!("flow at row {}, column {} is not finite (a flow must be dense: no NaN, infinity or invalid pixel)", i / flow.width, i % flow.width),
+        ));
     }
     Ok(())
 }

@@ -37,7 +37,7 @@ impl Sources {
     }
 
     /// The chosen frames, backward source first.
-    pub fn frames(&self) -> impl Iterator<Item = usize> {
+    pub fn frames(self) -> impl Iterator<Item = usize> {
         self.back.into_iter().chain(self.fwd)
     }
 }

@@ -175,10 +175,37 @@ fn bad_input_is_a_one_line_error_with_exit_code_2_and_no_outputs() {
     assert_rejected(|_, m| m["options"]["min_baseline_m"] = json!(50.0), "has no source");
     assert_rejected(|_, m| m["options"]["sigma"] = json!(0.0), "options.sigma");
     assert_rejected(|_, m| m["frames"][1]["name"] = json!("target"), "frames[1].name: 'target' is also the name of frames[0]");
-    assert_rejected(|dir, _| std::fs::remove_file(dir.join("flow/target_source.flo")).unwrap(), "no flow for target -> source");
+    assert_rejected(|dir, _| std::fs::remove_file(dir.join("flow/target_source.flo")).unwrap(), "no flow for target -> source: expected target_source.flo, target_source.npy or target_source.png");
     assert_rejected(|dir, _| {
         let small = flowdepth::grid::Grid::filled(10, 10, [0.0f32, 0.0]);
         write_flo(dir.join("flow/target_source.flo"), &small).unwrap();
     }, "flow is 10x10 but frame 'target' is 208x64");
     assert_rejected(|dir, _| std::fs::write(dir.join("flow/target_source.flo"), b"PIEH").unwrap(), "target_source.flo:");
+    assert_rejected(|dir, _| {
+        let mut flow = GoldenCase::load("case1_kitti_forward").flow();
+        flow.data[208 * 3 + 5][1] = f32::NAN;
+        std::fs::remove_file(dir.join("flow/target_source.flo")).unwrap();
+        flowdepth::io::npy::write_npy_flow(dir.join("flow/target_source.npy"), &flow).unwrap();
+    }, "flow[target -> source]: flow at row 3, column 5 is not finite");
+}
+
+#[test]
+fn flow_command_writes_the_flow_and_its_picture() {
+    let case = GoldenCase::load("case1_kitti_forward");
+    let tmp = tempfile::tempdir().unwrap();
+    let (a, b) = (tmp.path().join("a.png"), tmp.path().join("b.png"));
+    write_png_rgb(&a, &case.image("image_target.u8")).unwrap();
+    write_png_rgb(&b, &case.image("image_source.u8")).unwrap();
+    for ext in ["flo", "npy", "png"] {
+        let out = tmp.path().join(format!("f.{ext}"));
+        let viz = tmp.path().join(format!("f_{ext}.png"));
+        let run = flowdepth(&["flow", a.to_str().unwrap(), b.to_str().unwrap(), "--out", out.to_str().unwrap(), "--viz", viz.to_str().unwrap(), "--flow-preset", "fast"]);
+        assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+        let flow = flowdepth::io::read_flow(&out).unwrap();
+        assert_eq!((flow.width, flow.height), (208, 64));
+        assert!(flowdepth::io::image::read_image(&viz).is_ok());
+    }
+    let run = flowdepth(&["flow", a.to_str().unwrap(), "missing.png", "--out", "x.flo"]);
+    assert_eq!(run.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&run.stderr).contains("missing.png: file not found"));
 }

@@ -8,11 +8,12 @@
 //! | `motorcycle` | Middlebury 2014 Motorcycle (quarter res.) im0 -> im1 | u = -disp0GT, v = 0 where finite |
 //!
 //! Every method is scored by the same code here: EPE (mean end-point error over the
-//! pixels with ground truth) and Fl-all (KITTI's outlier rate: end-point error > 3 px and
-//! > 5% of the true flow's length). Times are medians of `repetitions` runs after two
+//! pixels with ground truth) and Fl-all (KITTI's outlier rate: end-point error above both
+//! 3 px and 5% of the true flow's length). Times are medians of about `repetitions` runs,
+//! done in [`ROUNDS`] rounds that alternate the two methods, each round after [`WARMUP`]
 //! warm-ups. OpenCV runs in `benches/opencv_dis.py` (`cv2.DISOpticalFlow` on grey
 //! images, `cv2.setNumThreads`), with the interpreter of the `.venv` that
-//! `scripts/setup-bench-python.sh` creates, or `FLOWDEPTH_BENCH_PYTHON`. Neither method
+//! `scripts/setup` creates from `requirements.txt`, or `FLOWDEPTH_BENCH_PYTHON`. Neither method
 //! gets a pose prior. The acceptance criteria printed after the table:
 //! `medium` EPE <= DIS MEDIUM's and time <= DIS MEDIUM's; `accurate` EPE <= 0.8 x DIS
 //! MEDIUM's; `fast` EPE <= DIS FAST's and time <= DIS FAST's.
@@ -30,8 +31,13 @@ use crate::io::{depth::read_depth_png, flo::read_flo, image::read_image, pfm::re
 
 use super::median;
 
-/// Untimed runs before the timed ones, for both methods.
+/// Untimed runs before the timed ones, for both methods (in every round).
 pub const WARMUP: usize = 2;
+
+/// The timed runs of each pair are split into this many rounds, alternating OpenCV and
+/// the built-in flow, so that a change of machine load in the middle of a run (other
+/// jobs on a shared machine) hits both methods alike.
+pub const ROUNDS: usize = 10;
 
 /// OpenCV DIS presets, as `benches/opencv_dis.py` names them.
 pub const DIS_PRESETS: [&str; 3] = ["ultrafast", "fast", "medium"];
@@ -141,9 +147,9 @@ pub fn score(flow: &FlowField, truth: &Grid<Option<[f32; 2]>>) -> Result<Score> 
     Ok(Score { epe: sum / n as f64, fl_all: outliers as f64 / n as f64 })
 }
 
-/// Runs `estimator` on `pair` in `pool`: the last flow and the median time of
+/// Runs `estimator` on `pair` in `pool`: the last flow and the times (ms) of
 /// `repetitions` runs after [`WARMUP`].
-pub fn time_builtin(estimator: &BuiltinFlow, pair: &Pair, pool: &rayon::ThreadPool, repetitions: usize) -> Result<(FlowField, f64)> {
+pub fn time_builtin(estimator: &BuiltinFlow, pair: &Pair, pool: &rayon::ThreadPool, repetitions: usize) -> Result<(FlowField, Vec<f64>)> {
     pool.install(|| {
         let mut flow = estimator.estimate(&pair.target, &pair.source, None)?;
         for _ in 1..WARMUP {
@@ -155,7 +161,7 @@ pub fn time_builtin(estimator: &BuiltinFlow, pair: &Pair, pool: &rayon::ThreadPo
             flow = estimator.estimate(&pair.target, &pair.source, None)?;
             times.push(start.elapsed().as_secs_f64() * 1e3);
         }
-        Ok((flow, median(&times)))
+        Ok((flow, times))
     })
 }
 
@@ -168,8 +174,22 @@ fn python() -> PathBuf {
     if venv.exists() { venv } else { "python3".into() }
 }
 
-/// Runs OpenCV DIS on `pair`: per preset, its flow and median time (ms).
-fn run_opencv(pair: &Pair, threads: usize, repetitions: usize) -> Result<BTreeMap<String, (FlowField, f64)>, String> {
+/// Runs OpenCV DIS on `pair`: per preset, its flow and the times (ms) of `repetitions` runs.
+fn run_opencv(pair: &Pair, threads: usize, repetitions: usize) -> Result<BTreeMap<String, (FlowField, Vec<f64>)>, String> {
+    let mut all = opencv_dis(&[(pair.name.to_string(), &pair.target_path, &pair.source_path)], &DIS_PRESETS, threads, repetitions, WARMUP)?;
+    Ok(all.remove(0))
+}
+
+/// Runs OpenCV DIS (`benches/opencv_dis.py`) on image pairs (name, target, source) with
+/// each of `presets`: per pair and preset, the flow target -> source and the times (ms) of
+/// `repetitions` runs after `warmup` untimed ones, on `threads` threads.
+pub fn opencv_dis(
+    pairs: &[(String, &Path, &Path)],
+    presets: &[&str],
+    threads: usize,
+    repetitions: usize,
+    warmup: usize,
+) -> Result<Vec<BTreeMap<String, (FlowField, Vec<f64>)>>, String> {
     let dir = std::env::temp_dir().join(format!(
         "flowdepth-bench-{}-{}",
         std::process::id(),
@@ -181,8 +201,9 @@ fn run_opencv(pair: &Pair, threads: usize, repetitions: usize) -> Result<BTreeMa
         .arg(&script)
         .arg("--out")
         .arg(&dir)
-        .args(["--threads", &threads.to_string(), "--reps", &repetitions.to_string(), "--warmup", &WARMUP.to_string()])
-        .arg(format!("{}={},{}", pair.name, pair.target_path.display(), pair.source_path.display()))
+        .args(["--threads", &threads.to_string(), "--reps", &repetitions.to_string(), "--warmup", &warmup.to_string()])
+        .args(["--presets", &presets.join(",")])
+        .args(pairs.iter().map(|(name, t, s)| format!("{name}={},{}", t.display(), s.display())))
         .output()
         .map_err(|e| format!("cannot run {} {}: {e}", python.display(), script.display()))?;
     let result = (|| {
@@ -194,13 +215,21 @@ fn run_opencv(pair: &Pair, threads: usize, repetitions: usize) -> Result<BTreeMa
             &std::fs::read(dir.join("timings.json")).map_err(|e| format!("no timings.json from {}: {e}", script.display()))?,
         )
         .map_err(|e| format!("bad timings.json: {e}"))?;
-        let mut out = BTreeMap::new();
-        for preset in DIS_PRESETS {
-            let ms = timings["median_ms"][pair.name][preset].as_f64().ok_or_else(|| format!("timings.json lacks {preset}"))?;
-            let flow = read_flo(dir.join(format!("{}.{preset}.flo", pair.name))).map_err(|e| e.to_string())?;
-            out.insert(preset.to_string(), (flow, ms));
-        }
-        Ok(out)
+        pairs
+            .iter()
+            .map(|(name, _, _)| {
+                let mut out = BTreeMap::new();
+                for preset in presets {
+                    let times = timings["times_ms"][name.as_str()][preset]
+                        .as_array()
+                        .and_then(|t| t.iter().map(serde_json::Value::as_f64).collect::<Option<Vec<f64>>>())
+                        .ok_or_else(|| format!("timings.json lacks the times of {name} {preset}"))?;
+                    let flow = read_flo(dir.join(format!("{name}.{preset}.flo"))).map_err(|e| e.to_string())?;
+                    out.insert(preset.to_string(), (flow, times));
+                }
+                Ok(out)
+            })
+            .collect()
     })();
     // Best effort: a leftover temp folder is harmless.
     let _ = std::fs::remove_dir_all(&dir);
@@ -224,29 +253,40 @@ pub fn run(data_root: &Path, threads: usize, repetitions: usize) -> Result<Repor
         .num_threads(threads.max(1))
         .build()
         .map_err(|e| Error::Internal(format!("cannot start {threads} threads: {e}")))?;
+    let per_round = per_round(repetitions);
     println!(
-        "optical flow benchmark: {threads} thread(s), median of {repetitions} runs after {WARMUP} warm-ups, no pose prior"
+        "optical flow benchmark: {threads} thread(s), median of {} runs per method in {ROUNDS} rounds alternating the methods \
+         (each after {WARMUP} warm-ups), no pose prior",
+        per_round * ROUNDS
     );
     println!("{:<11} {:>9} {:<17} {:>8} {:>8} {:>9}", "pair", "size", "method", "EPE", "Fl-all", "time ms");
+    let builtin: Vec<BuiltinFlow> = Preset::ALL.into_iter().map(BuiltinFlow::new).collect();
     for pair in &pairs {
-        let mut rows = Vec::new();
-        // OpenCV first, then the built-in presets, back to back on the same pair.
-        match run_opencv(pair, threads, repetitions) {
-            Ok(dis) => {
-                for (preset, (flow, ms)) in dis {
-                    rows.push(Row { method: format!("dis {preset}"), score: score(&flow, &pair.truth)?, median_ms: ms });
+        // Method name -> (last flow, times of all rounds).
+        let mut runs: BTreeMap<String, (FlowField, Vec<f64>)> = BTreeMap::new();
+        let mut add = |method: String, flow: FlowField, times: Vec<f64>| {
+            let entry = runs.entry(method).or_insert_with(|| (Grid { width: 0, height: 0, data: Vec::new() }, Vec::new()));
+            entry.0 = flow;
+            entry.1.extend(times);
+        };
+        for _ in 0..ROUNDS {
+            if report.opencv_skipped.is_none() {
+                match run_opencv(pair, threads, per_round) {
+                    Ok(dis) => dis.into_iter().for_each(|(preset, (flow, times))| add(format!("dis {preset}"), flow, times)),
+                    Err(why) => {
+                        println!("OpenCV DIS skipped: {why} (run scripts/setup)");
+                        report.opencv_skipped = Some(why);
+                    }
                 }
             }
-            Err(why) => {
-                if report.opencv_skipped.is_none() {
-                    println!("OpenCV DIS skipped: {why} (run scripts/setup-bench-python.sh)");
-                }
-                report.opencv_skipped = Some(why);
+            for (preset, estimator) in Preset::ALL.into_iter().zip(&builtin) {
+                let (flow, times) = time_builtin(estimator, pair, &pool, per_round)?;
+                add(format!("builtin {preset}"), flow, times);
             }
         }
-        for preset in Preset::ALL {
-            let (flow, ms) = time_builtin(&BuiltinFlow::new(preset), pair, &pool, repetitions)?;
-            rows.push(Row { method: format!("builtin {preset}"), score: score(&flow, &pair.truth)?, median_ms: ms });
+        let mut rows = Vec::new();
+        for (method, (flow, times)) in &runs {
+            rows.push(Row { method: method.clone(), score: score(flow, &pair.truth)?, median_ms: median(times) });
         }
         rows.sort_by_key(|r| method_order(&r.method));
         for r in &rows {
@@ -272,6 +312,11 @@ pub fn run(data_root: &Path, threads: usize, repetitions: usize) -> Result<Repor
         println!("{} passed, {} failed", report.criteria.len() - failed, failed);
     }
     Ok(report)
+}
+
+/// Timed runs per method and round, for about `repetitions` in all.
+fn per_round(repetitions: usize) -> usize {
+    repetitions.max(1).div_ceil(ROUNDS)
 }
 
 fn method_order(method: &str) -> usize {
@@ -322,4 +367,45 @@ fn criteria(pair: &'static str, rows: &[Row]) -> Vec<Criterion> {
             fast.median_ms <= dis_fast.median_ms,
         ),
     ]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn score_is_epe_and_kitti_outlier_rate_over_known_pixels() {
+        let truth = Grid { width: 4, height: 1, data: vec![Some([10.0, 0.0]), Some([100.0, 0.0]), Some([0.0, 0.0]), None] };
+        // Errors 4 (> 3 px and > 5% of 10: outlier), 4 (< 5% of 100: not), 0; the unknown
+        // pixel is ignored whatever its flow.
+        let flow = Grid { width: 4, height: 1, data: vec![[14.0, 0.0], [100.0, 4.0], [0.0, 0.0], [1e6, 1e6]] };
+        let s = score(&flow, &truth).unwrap();
+        assert!((s.epe - 8.0 / 3.0).abs() < 1e-12, "{s:?}");
+        assert!((s.fl_all - 1.0 / 3.0).abs() < 1e-12, "{s:?}");
+        let small = Grid { width: 2, height: 2, data: vec![[0.0; 2]; 4] };
+        assert!(score(&small, &truth).is_err());
+    }
+
+    #[test]
+    fn criteria_compare_against_the_right_dis_presets() {
+        let row = |method: &str, epe: f64, ms: f64| Row { method: method.into(), score: Score { epe, fl_all: 0.0 }, median_ms: ms };
+        let rows = [
+            row("builtin fast", 1.0, 5.0),
+            row("builtin medium", 0.9, 20.0),
+            row("builtin accurate", 0.7, 500.0),
+            row("dis fast", 1.1, 4.0),
+            row("dis medium", 1.0, 30.0),
+        ];
+        let pass: Vec<bool> = criteria("p", &rows).iter().map(|c| c.pass).collect();
+        // medium EPE, medium time, accurate EPE (0.7 <= 0.8), fast EPE, fast time (5 > 4).
+        assert_eq!(pass, [true, true, true, true, false]);
+        assert!(criteria("p", &rows[..4]).is_empty());
+    }
+
+    #[test]
+    fn missing_data_is_reported_as_skipped() {
+        let dir = tempfile::tempdir().unwrap();
+        let report = run(dir.path(), 1, 1).unwrap();
+        assert!(report.skipped.is_some() && report.rows.is_empty() && !report.all_pass());
+    }
 }

@@ -2,6 +2,7 @@
 //! data in `shared/data`.
 
 pub mod flow;
+pub mod depth;
 pub mod geometry;
 
 /// Median of a non-empty list of timings (mean of the two middle values for an even count).

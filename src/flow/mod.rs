@@ -1,6 +1,7 @@
 //! Optical flow target -> source, behind one trait with several backends.
 
 pub mod builtin;
+pub mod onnx;
 pub mod supplied;
 
 use crate::camera::{Intrinsics, Pose};
@@ -23,6 +24,16 @@ pub struct PosePrior {
 pub trait FlowEstimator: Send + Sync {
     fn name(&self) -> &str;
     fn estimate(&self, target: &RgbImage, source: &RgbImage, prior: Option<&PosePrior>) -> Result<FlowField>;
+}
+
+impl<E: FlowEstimator + ?Sized> FlowEstimator for Box<E> {
+    fn name(&self) -> &str {
+        (**self).name()
+    }
+
+    fn estimate(&self, target: &RgbImage, source: &RgbImage, prior: Option<&PosePrior>) -> Result<FlowField> {
+        (**self).estimate(target, source, prior)
+    }
 }
 
 /// Where the pipeline gets the flow target -> source of a pair: a flow estimator (every

@@ -3,7 +3,9 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::grid::Grid;
+pub mod classical;
+
+use crate::grid::{Grid, RgbImage};
 use crate::proposal::Proposal;
 
 /// How the proposals of a target are combined.
@@ -13,12 +15,15 @@ pub enum FusionMode {
     /// No fusion: per pixel, the proposal with the highest confidence (the first on ties).
     #[default]
     None,
+    /// Confidence-weighted log-depth average with edge-aware filling ([`classical`]).
+    Classical,
 }
 
 /// Fuses the proposals (all of the target's size) into one depth and confidence map.
-pub fn fuse(mode: FusionMode, proposals: &[Proposal]) -> Proposal {
+pub fn fuse(mode: FusionMode, target: &RgbImage, proposals: &[Proposal]) -> Proposal {
     match mode {
         FusionMode::None => best_per_pixel(proposals),
+        FusionMode::Classical => classical::fuse_classical(target, proposals, &classical::ClassicalParams::default()),
     }
 }
 
@@ -51,7 +56,7 @@ mod tests {
     fn most_confident_proposal_wins_each_pixel() {
         let a = proposal(vec![1.0, 2.0], vec![0.9, 0.1]);
         let b = proposal(vec![3.0, 4.0], vec![0.9, 0.5]);
-        let f = fuse(FusionMode::None, &[a, b]);
+        let f = fuse(FusionMode::None, &Grid::filled(2, 1, [0; 3]), &[a, b]);
         assert_eq!(f.depth.data, vec![1.0, 4.0]);
         assert_eq!(f.confidence.data, vec![0.9, 0.5]);
     }

@@ -32,6 +32,7 @@ use std::path::Path;
 use ::image::{DynamicImage, EncodableLayout, ImageBuffer, ImageFormat, Pixel, PixelWithColorType};
 
 use crate::error::{Error, Result};
+use crate::grid::{FlowField, Grid};
 
 /// The largest width or height (in pixels) any decoder accepts: 2^15.
 pub const MAX_SIDE: usize = 1 << 15;
@@ -102,9 +103,60 @@ where
     Ok(png)
 }
 
+/// Flow file formats, chosen by extension: `.flo`, `.npy`, `.png` (KITTI).
+pub const FLOW_EXTENSIONS: [&str; 3] = ["flo", "npy", "png"];
+
+/// Reads a flow file by its extension (see [`FLOW_EXTENSIONS`]); KITTI pixels marked
+/// invalid and `.flo` unknowns read as NaN.
+pub fn read_flow(path: impl AsRef<Path>) -> Result<FlowField> {
+    let path = path.as_ref();
+    match extension(path).as_str() {
+        "flo" => flo::read_flo(path),
+        "npy" => npy::read_npy_flow(path),
+        "png" => kitti_flow::read_kitti_flow_png(path).map(|(flow, _)| flow),
+        _ => Err(unknown_flow_extension(path)),
+    }
+}
+
+/// Writes a flow file by its extension (see [`FLOW_EXTENSIONS`]); in a KITTI PNG the
+/// non-finite pixels are marked invalid.
+pub fn write_flow(path: impl AsRef<Path>, flow: &FlowField) -> Result<()> {
+    let path = path.as_ref();
+    match extension(path).as_str() {
+        "flo" => flo::write_flo(path, flow),
+        "npy" => npy::write_npy_flow(path, flow),
+        "png" => {
+            let valid = Grid { width: flow.width, height: flow.height, data: flow.data.iter().map(|uv| uv.iter().all(|v| v.is_finite())).collect() };
+            kitti_flow::write_kitti_flow_png(path, flow, &valid)
+        }
+        _ => Err(unknown_flow_extension(path)),
+    }
+}
+
+fn extension(path: &Path) -> String {
+    path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase()
+}
+
+fn unknown_flow_extension(path: &Path) -> Error {
+    Error::file(path, format!("unknown flow format: expected one of .{}", FLOW_EXTENSIONS.join(", .")))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn flow_files_round_trip_by_extension() {
+        let dir = tempfile::tempdir().unwrap();
+        let flow = Grid { width: 3, height: 2, data: vec![[1.5, -2.0], [0.25, 3.0], [-7.0, 0.0], [1.0, 1.0], [2.0, -0.5], [0.0, 0.125]] };
+        for ext in FLOW_EXTENSIONS {
+            let p = dir.path().join(format!("f.{ext}"));
+            write_flow(&p, &flow).unwrap();
+            assert_eq!(read_flow(&p).unwrap(), flow, "{ext}");
+        }
+        let e = write_flow(dir.path().join("f.txt"), &flow).unwrap_err().to_string();
+        assert!(e.ends_with("unknown flow format: expected one of .flo, .npy, .png"), "{e}");
+    }
 
     #[test]
     fn sizes_outside_one_to_max_side_are_rejected() {

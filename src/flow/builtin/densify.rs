@@ -1,6 +1,7 @@
-//! Dense flow from the patch flows (after Kroeger et al. 2016, sec. 2.2): each pixel
+//! Dense flow from the patch flows (after the DIS paper, sec. 2.2): each pixel
 //! takes the average of the flows of the patches that cover it, each weighted by how well
-//! it explains that pixel, 1 / max(1, (r / R)^2) with r = I_s(x + u) - I_t(x) - bias,
+//! it explains that pixel, 1 / max(1, (r / R)^2) with r = I_s(x + u) - I_t(x) - bias
+//! and R = [`RESIDUAL_SCALE`],
 //! where `bias` is the patch's mean brightness difference (the search matches
 //! mean-normalised patches). DIS weights by 1 / max(1, |r|); the squared, steeper
 //! weight lets the patch that matches a pixel win over patches that straddle an
@@ -11,15 +12,16 @@ use rayon::prelude::*;
 use super::image::{Flow, floor_i, min_rows};
 use super::pool::Pool;
 use super::search::{Level, PatchFlow, PatchGrid};
-use super::simd::multiversion;
+use crate::simd::multiversion;
 use super::PATCH as P;
 
 /// Rows per parallel task.
 const BAND: usize = 8;
-/// Residual (grey levels) below which a patch gets the full weight R.
+/// Residual (grey levels) up to which a patch gets the full weight.
 const RESIDUAL_SCALE: f32 = 0.5;
 
 multiversion! {
+    /// The dense flow of the rows `y0..` (as many as `u` holds).
     fn densify_band(level: &Level, grid: &PatchGrid, patches: &[PatchFlow], y0: usize, u: &mut [f32], v: &mut [f32]) {
         let w = level.target.w;
         let span = grid.xs.last().map_or(0, |&x| x + P).max(w);

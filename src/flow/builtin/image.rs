@@ -4,7 +4,7 @@
 use rayon::prelude::*;
 
 use super::pool::Pool;
-use super::simd::multiversion;
+use crate::simd::multiversion;
 use crate::grid::{FlowField, Grid, RgbImage};
 
 /// A single-channel f32 raster of `w` x `h` pixels with a border of `pad` pixels on each
@@ -218,13 +218,18 @@ impl Flow {
             chunks.push((start, band));
             rest = tail;
         }
-        chunks.into_par_iter().with_min_len(min_rows(4 * w)).for_each(|(start, band)| {
+        let scratch = || vec![0.0f32; 4 * w];
+        chunks.into_par_iter().with_min_len(min_rows(4 * w)).for_each_init(scratch, |buf, (start, band)| {
             let (y0, y1, _) = rows[start];
-            let horizontal = |c: &[f32], y: usize| -> Vec<f32> {
+            let (u0, rest) = buf.split_at_mut(w);
+            let (u1, rest) = rest.split_at_mut(w);
+            let (v0, v1) = rest.split_at_mut(w);
+            for (out, c, y) in [(&mut *u0, &self.u, y0), (&mut *u1, &self.u, y1), (&mut *v0, &self.v, y0), (&mut *v1, &self.v, y1)] {
                 let row = &c[y * self.w..][..self.w];
-                cols.iter().map(|&(x0, x1, fx)| f * (row[x0] + fx * (row[x1] - row[x0]))).collect()
-            };
-            let (u0, u1, v0, v1) = (horizontal(&self.u, y0), horizontal(&self.u, y1), horizontal(&self.v, y0), horizontal(&self.v, y1));
+                for (o, &(x0, x1, fx)) in out.iter_mut().zip(&cols) {
+                    *o = f * (row[x0] + fx * (row[x1] - row[x0]));
+                }
+            }
             for (r, row) in band.chunks_mut(w).enumerate() {
                 let fy = rows[start + r].2;
                 for x in 0..w {

@@ -5,18 +5,27 @@
 //! Coarse to fine over a grey-level pyramid, each level: (1) patch flows on a regular
 //! grid by inverse-compositional Gauss-Newton search of mean-normalised patches, started
 //! from the best of the coarser level's flow and, with spatial propagation, the flows of
-//! already-searched neighbours ([`search`]); (2) a dense flow as the robustly weighted
-//! average of the patches covering each pixel ([`densify`]); (3) variational refinement
-//! ([`variational`]). The result at the finest level searched is upsampled bilinearly.
+//! already-searched neighbours (`search`); (2) a dense flow as the robustly weighted
+//! average of the patches covering each pixel (`densify`); (3) variational refinement
+//! (`variational`). The result at the finest level searched is upsampled bilinearly.
+//!
+//! Where this departs from the paper, for accuracy on real pairs with occlusions: the
+//! patch search is damped (Levenberg-Marquardt), the densification weights fall with the
+//! squared residual, the refinement's smoothness is edge-aware and ignores the data
+//! where the flow leaves the image, and [`Preset::Accurate`] also estimates the backward
+//! flow to find occlusions and fill them from their consistent neighbours
+//! (`occlusion`).
 //!
 //! With a [`PosePrior`] the search also starts from the rotation-compensated
 //! (infinite-depth) flow on every level and searches along the epipolar line on the
-//! coarsest levels ([`prior`]), which recovers the large flows of strong camera rotation
+//! coarsest levels (`prior`), which recovers the large flows of strong camera rotation
 //! and long baselines; the returned flow is still refined freely in 2-D, so off-epipolar
 //! motion (moving objects, a wrong pose) stays visible.
 //!
 //! Parallel over rows and stripes of patch rows with rayon, cut by image size only: the
-//! flow is bit-identical whatever the number of threads.
+//! flow is bit-identical whatever the number of threads. The hot loops are vectorised
+//! (AVX2 where the CPU has it, chosen at run time, with the same result), and the large
+//! buffers are reused across calls.
 
 mod densify;
 mod image;
@@ -24,7 +33,6 @@ mod occlusion;
 mod pool;
 mod prior;
 mod search;
-mod simd;
 mod variational;
 
 use std::str::FromStr;
@@ -169,7 +177,7 @@ impl BuiltinFlow {
         if !(r.omega > 0.0 && r.omega < 2.0) {
             return Err(Error::invalid("refine.omega", format!("SOR factor must be in (0, 2), got {}", r.omega)));
         }
-        if !(r.edge > 0.0) {
+        if !(r.edge.is_finite() && r.edge > 0.0) {
             return Err(Error::invalid("refine.edge", format!("must be positive, got {}", r.edge)));
         }
         for (name, v) in [("alpha", r.alpha), ("gamma", r.gamma), ("delta", r.delta)] {

@@ -11,15 +11,21 @@ pub(super) struct Pool {
     spare: Mutex<Vec<Vec<f32>>>,
 }
 
-/// At most this many spare buffers are kept.
-const KEEP: usize = 64;
+/// At most this many bytes of spare buffers are kept (one `accurate` estimate at KITTI
+/// size uses about 70 MiB).
+const KEEP_BYTES: usize = 128 << 20;
 
 impl Pool {
     /// A buffer of exactly `len` elements, reusing the smallest spare one that fits.
     pub fn take(&self, len: usize) -> Vec<f32> {
         let reused = {
             let mut spare = self.spare.lock().unwrap_or_else(|e| e.into_inner());
-            let best = spare.iter().enumerate().filter(|(_, b)| b.capacity() >= len).min_by_key(|(_, b)| b.capacity()).map(|(i, _)| i);
+            let best = spare
+                .iter()
+                .enumerate()
+                .filter(|(_, b)| b.capacity() >= len)
+                .min_by_key(|(_, b)| b.capacity())
+                .map(|(i, _)| i);
             best.map(|i| spare.swap_remove(i))
         };
         let mut buf = reused.unwrap_or_default();
@@ -27,10 +33,11 @@ impl Pool {
         buf
     }
 
-    /// Returns a buffer for reuse.
+    /// Returns a buffer for reuse (dropped when the pool is full).
     pub fn give(&self, buf: Vec<f32>) {
         let mut spare = self.spare.lock().unwrap_or_else(|e| e.into_inner());
-        if spare.len() < KEEP {
+        let held: usize = spare.iter().map(|b| b.capacity() * size_of::<f32>()).sum();
+        if held + buf.capacity() * size_of::<f32>() <= KEEP_BYTES {
             spare.push(buf);
         }
     }

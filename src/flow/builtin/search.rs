@@ -1,5 +1,5 @@
 //! Sparse patch flow: inverse-compositional search of PATCH x PATCH patches on a regular
-//! grid (Kroeger et al. 2016, sec. 2.1), each started from the best of several candidate
+//! grid (DIS paper, sec. 2.1), each started from the best of several candidate
 //! flows (the coarser level's flow, its already-searched neighbours, pose-prior guesses).
 
 use rayon::prelude::*;
@@ -369,7 +369,7 @@ fn search_stripe_avx2(level: &Level, grid: &PatchGrid, params: &SearchParams, ca
 
 fn search_stripe(level: &Level, grid: &PatchGrid, params: &SearchParams, candidates: Candidates<'_>, row0: usize, out: &mut [PatchFlow]) {
     #[cfg(target_arch = "x86_64")]
-    if super::simd::has_avx2() {
+    if crate::simd::has_avx2() {
         // SAFETY: the CPU supports AVX2, checked just above.
         return unsafe { search_stripe_avx2(level, grid, params, candidates, row0, out) };
     }
@@ -387,4 +387,50 @@ pub(super) fn search(level: &Level, grid: &PatchGrid, params: &SearchParams, can
         .enumerate()
         .for_each(|(s, chunk)| search_stripe(level, grid, params, candidates, s * stripe_rows, chunk));
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A level whose planes hold pseudo-random grey levels.
+    fn random_level(w: usize, h: usize) -> Level {
+        let pool = Pool::default();
+        let mut state = 7u32;
+        let mut plane = || {
+            let mut p = Plane::new(w, h, 2 * P, &pool);
+            for v in &mut p.data {
+                state = state.wrapping_mul(1664525).wrapping_add(1013904223);
+                *v = (state >> 8) as f32 / (1u32 << 24) as f32 * 255.0;
+            }
+            p
+        };
+        Level { target: plane(), gx: plane(), gy: plane(), source: plane() }
+    }
+
+    #[test]
+    fn avx2_evaluation_is_bit_identical_to_the_portable_one() {
+        if !crate::simd::has_avx2() {
+            return;
+        }
+        let level = random_level(40, 30);
+        for (ox, oy) in [(0, 0), (13, 7), (32, 22)] {
+            let t = template(&level, ox, oy);
+            for (u, v) in [(0.0, 0.0), (-3.3, 1.7), (5.01, -2.99), (t.lo[0], t.hi[1])] {
+                let a = evaluate(&level, &t, u, v);
+                // SAFETY: AVX2 is available (checked above).
+                let b = unsafe { evaluate_avx2(&level, &t, u, v) };
+                let bits = |e: Eval| [e.d.to_bits(), e.d2.to_bits(), e.dgx.to_bits(), e.dgy.to_bits()];
+                assert_eq!(bits(a), bits(b), "patch ({ox}, {oy}) flow ({u}, {v})");
+            }
+        }
+    }
+
+    #[test]
+    fn origins_cover_every_pixel() {
+        assert_eq!(origins(5, 4), [0]);
+        assert_eq!(origins(8, 4), [0]);
+        assert_eq!(origins(17, 4), [0, 4, 8, 9]);
+        assert_eq!(origins(16, 4), [0, 4, 8]);
+    }
 }

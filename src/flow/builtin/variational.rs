@@ -1,4 +1,4 @@
-//! Variational refinement of a dense flow (Kroeger et al. 2016, sec. 2.3, after Brox et
+//! Variational refinement of a dense flow (DIS paper, sec. 2.3, after Brox et
 //! al., ECCV 2004): one warp of the source by the current flow, then the increment
 //! (du, dv) minimising
 //!
@@ -21,7 +21,7 @@ use rayon::prelude::*;
 use super::image::{Flow, Plane, min_rows};
 use super::pool::Pool;
 use super::search::Level;
-use super::simd::multiversion;
+use crate::simd::multiversion;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RefineParams {
@@ -200,17 +200,20 @@ fn pack_row(dense: &[f32], w: usize, y: usize, red: &mut [f32], black: &mut [f32
 
 multiversion! {
     /// Robust weights of one row of one colour: the smoothness edge weights from the
-    /// current flow and the per-pixel data system. `shift` is the offset of the right
-    /// neighbour in the other colour's row (index j + shift + 1).
-    fn weights_row(block: &mut [f32], mid: &[f32], down: &[f32], stride: usize, shift: usize, p: &RefineParams) {
+    /// current flow and the per-pixel data system. `own_uv` holds the row's flow channels
+    /// and `block` its channels from U0 on; `mid` and `down` the other colour's flow
+    /// channels in this row and the next. `shift` is the offset of the right neighbour in
+    /// the other colour's row (index j + shift + 1).
+    fn weights_row(own_uv: &[f32], block: &mut [f32], mid: &[f32], down: &[f32], stride: usize, shift: usize, p: &RefineParams) {
         let n = stride - 2;
-        let (head, rest) = block.split_at_mut(WR * stride);
+        let (head, rest) = block.split_at_mut((WR - U0) * stride);
         let (wrd, rest) = rest.split_at_mut(2 * stride);
         let (wr, wd) = wrd.split_at_mut(stride);
         let (sys, rest) = rest.split_at_mut(5 * stride);
-        let cur = |c: usize| &head[c * stride + 1..][..n];
-        let (u, v, u0, v0) = (cur(U), cur(V), cur(U0), cur(V0));
-        let mr = &rest[(MR - MR) * stride + 1..][..n];
+        let (u, v) = (&own_uv[U * stride + 1..][..n], &own_uv[V * stride + 1..][..n]);
+        let (u0, v0) = (&head[1..][..n], &head[(V0 - U0) * stride + 1..][..n]);
+        // `rest` starts at channel MR.
+        let mr = &rest[1..][..n];
         let md = &rest[(MD - MR) * stride + 1..][..n];
         let kc = |c: usize| &rest[(K + c - MR) * stride + 1..][..n];
         let (k0, k1, k2, k3, k4, k5, k6, k7, k8) = (kc(0), kc(1), kc(2), kc(3), kc(4), kc(5), kc(6), kc(7), kc(8));
@@ -290,10 +293,32 @@ fn shift(colour: usize, y: usize) -> usize {
     first_x(colour, y)
 }
 
-fn weights_pass(this: &mut Packed, other: &Packed, h: usize, colour: usize, p: &RefineParams) {
-    let stride = this.stride;
-    this.rows_mut(h).enumerate().with_min_len(min_rows(2 * stride)).for_each(|(y, block)| {
-        weights_row(block, other.block(y), other.block(y + 1), stride, shift(colour, y), p);
+/// Each row block of `packed` split into its flow channels (U, V), shared, and the rest
+/// (from U0 on), writable.
+fn split_flows(packed: &mut Packed) -> (Vec<&[f32]>, Vec<&mut [f32]>) {
+    let (stride, b) = (packed.stride, packed.block_len());
+    packed
+        .data
+        .chunks_exact_mut(b)
+        .map(|block| {
+            let (uv, rest) = block.split_at_mut(2 * stride);
+            (&*uv, rest)
+        })
+        .unzip()
+}
+
+/// The robust weights of both colours: each reads only the flows (its own and the other
+/// colour's), which neither changes, so both colours run in one parallel pass.
+fn weights_pass(red: &mut Packed, black: &mut Packed, h: usize, p: &RefineParams) {
+    let stride = red.stride;
+    let (red_uv, red_rest) = split_flows(red);
+    let (black_uv, black_rest) = split_flows(black);
+    // Row y is block y + 1; blocks 0 and h + 1 are the zero borders.
+    let rows = red_rest.into_iter().zip(black_rest).enumerate().skip(1).take(h);
+    rows.collect::<Vec<_>>().into_par_iter().with_min_len(min_rows(stride)).for_each(|(b, (r, k))| {
+        let y = b - 1;
+        weights_row(red_uv[b], r, black_uv[b], black_uv[b + 1], stride, shift(0, y), p);
+        weights_row(black_uv[b], k, red_uv[b], red_uv[b + 1], stride, shift(1, y), p);
     });
 }
 
@@ -336,8 +361,7 @@ pub(super) fn refine(level: &Level, p: &RefineParams, flow: &mut Flow, data_mask
     }
     let [red, black] = &mut colours;
     for _ in 0..p.fixed_point_iterations {
-        weights_pass(red, black, h, 0, p);
-        weights_pass(black, red, h, 1, p);
+        weights_pass(red, black, h, p);
         for _ in 0..p.sor_iterations {
             sor_pass(red, black, h, 0, p.omega);
             sor_pass(black, red, h, 1, p.omega);

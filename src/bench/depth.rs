@@ -1,0 +1,213 @@
+//! `flowdepth bench depth`: the flow-to-depth proposals from the built-in flow on real
+//! data in `shared/data` — rectified stereo pairs as two-view windows, pose refinement
+//! on KITTI odometry, and 7-Scenes video pairs (against OpenCV DIS MEDIUM flow).
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use super::median;
+use crate::camera::{Intrinsics, centre, relative_pose, rotation_error_deg, translation_direction_error_deg};
+use crate::error::Result;
+use crate::eval::datasets::{Sequence, StereoPair, kitti_odometry, kitti_stereo, middlebury_stereo, seven_scenes};
+use crate::flow::{FlowEstimator, PosePrior};
+use crate::grid::{FlowField, ScalarMap};
+use crate::pipeline::Frame;
+use crate::proposal::{Proposal, TwoView, default_sigma, flow_to_depth};
+use crate::refine::{RefineOptions, refine_pose};
+use crate::select::select_sources;
+use crate::synthetic::perturbed_pose;
+
+/// Accuracy of a stereo pair's proposal on ground-truth pixels with confidence >= 0.5.
+#[derive(Debug, Clone)]
+pub struct StereoScore {
+    pub name: &'static str,
+    /// Fraction of ground-truth pixels with confidence >= 0.5.
+    pub coverage: f64,
+    pub abs_rel_metric: f64,
+    pub abs_rel_median_scaled: f64,
+}
+
+/// The proposal of a two-view stereo window with the known geometry (no refinement).
+pub fn stereo_proposal(pair: &StereoPair, flow: &dyn FlowEstimator) -> Result<Proposal> {
+    let t_ts = relative_pose(&pair.left.c2w, &pair.right.c2w);
+    let prior = PosePrior { k_target: pair.left.intrinsics, k_source: pair.right.intrinsics, t_ts };
+    let field = flow.estimate(&pair.left.image, &pair.right.image, Some(&prior))?;
+    let view = TwoView { k_target: &pair.left.intrinsics, k_source: &pair.right.intrinsics, t_ts: &t_ts };
+    Ok(flow_to_depth(&field, &view, default_sigma(pair.left.image.width)))
+}
+
+/// abs_rel over the pixels where `gt > 0`, `pred > 0` and `keep`, metric and
+/// median-scaled, and the number of such pixels.
+fn abs_rel(pred: &ScalarMap, gt: &ScalarMap, keep: impl Fn(usize) -> bool) -> (f64, f64, usize) {
+    let pairs: Vec<(f64, f64)> = (0..gt.len())
+        .filter(|&i| gt.data[i] > 0.0 && pred.data[i] > 0.0 && keep(i))
+        .map(|i| (pred.data[i] as f64, gt.data[i] as f64))
+        .collect();
+    if pairs.is_empty() {
+        return (f64::NAN, f64::NAN, 0);
+    }
+    let rel = |scale: f64| pairs.iter().map(|(p, g)| (p * scale - g).abs() / g).sum::<f64>() / pairs.len() as f64;
+    let scale = median(&pairs.iter().map(|p| p.1).collect::<Vec<_>>()) / median(&pairs.iter().map(|p| p.0).collect::<Vec<_>>());
+    (rel(1.0), rel(scale), pairs.len())
+}
+
+pub fn score_stereo(name: &'static str, pair: &StereoPair, proposal: &Proposal) -> StereoScore {
+    let gt_pixels = pair.depth.data.iter().filter(|&&d| d > 0.0).count();
+    let (metric, scaled, n) = abs_rel(&proposal.depth, &pair.depth, |i| proposal.confidence.data[i] >= 0.5);
+    StereoScore { name, coverage: n as f64 / gt_pixels.max(1) as f64, abs_rel_metric: metric, abs_rel_median_scaled: scaled }
+}
+
+/// The stereo pairs of `shared/data`: Middlebury 2014 Motorcycle (its calib.txt) and
+/// KITTI 2015 000046 with the 1242x375 KITTI raw calibration (f = 721.5377 px,
+/// B = 0.5327 m), since KITTI 2015's own calibration is not in the data.
+pub fn stereo_pairs(data_root: &Path) -> Result<Vec<(&'static str, StereoPair)>> {
+    let kitti_k = Intrinsics { fx: 721.5377, fy: 721.5377, cx: 609.5593, cy: 172.854 };
+    Ok(vec![
+        ("Middlebury 2014 Motorcycle (metric)", middlebury_stereo::load(&data_root.join("middlebury_stereo_2014/trainingQ/Motorcycle"))?),
+        ("KITTI 2015 000046 (median-scaled)", kitti_stereo::load(&data_root.join("kitti_stereo_2015/training"), "000046_10", kitti_k, 0.5327)?),
+    ])
+}
+
+/// Pose refinement from perturbed poses with the built-in flow.
+#[derive(Debug, Clone)]
+pub struct RefineScore {
+    pub pairs: usize,
+    /// Per pair: (rotation, translation direction) error in degrees after refinement.
+    pub errors: Vec<(f64, f64)>,
+}
+
+/// For each target of `frames` with a source at `threshold_m` (the nearest ahead, else
+/// behind), the GT relative pose perturbed by exactly `rot_deg` / `dir_deg` about random
+/// axes (seeded), refined with the flow of `flow`.
+pub fn refine_from_perturbed(
+    frames: &[Frame],
+    threshold_m: f64,
+    rot_deg: f64,
+    dir_deg: f64,
+    flow: &dyn FlowEstimator,
+    seed: u64,
+) -> Result<RefineScore> {
+    let centres: Vec<_> = frames.iter().map(|f| centre(&f.c2w)).collect();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut errors = Vec::new();
+    for t in 0..frames.len() {
+        let sources = select_sources(&centres, t, threshold_m);
+        let Some(s) = sources.fwd.or(sources.back) else { continue };
+        let (tf, sf) = (&frames[t], &frames[s]);
+        let truth = relative_pose(&tf.c2w, &sf.c2w);
+        let initial = perturbed_pose(&truth, rot_deg, dir_deg, 1.0, &mut rng);
+        let prior = PosePrior { k_target: tf.intrinsics, k_source: sf.intrinsics, t_ts: initial };
+        let field = flow.estimate(&tf.image, &sf.image, Some(&prior))?;
+        let sigma = default_sigma(tf.image.width);
+        let r = refine_pose(&field, &tf.intrinsics, &sf.intrinsics, &initial, sigma, &RefineOptions::default())?;
+        errors.push((rotation_error_deg(&r.t_ts, &truth), translation_direction_error_deg(&r.t_ts, &truth)));
+    }
+    Ok(RefineScore { pairs: errors.len(), errors })
+}
+
+/// Median relative depth error of a proposal over pixels with ground truth and a valid
+/// proposal, and the fraction of ground-truth pixels that have one.
+pub fn median_relative_error(proposal: &Proposal, gt: &ScalarMap, max_depth_m: f64) -> (f64, f64) {
+    let rel: Vec<f64> = (0..gt.len())
+        .filter(|&i| gt.data[i] > 0.0 && (gt.data[i] as f64) < max_depth_m && proposal.depth.data[i] > 0.0)
+        .map(|i| ((proposal.depth.data[i] - gt.data[i]) / gt.data[i]).abs() as f64)
+        .collect();
+    let gt_pixels = gt.data.iter().filter(|&&d| d > 0.0).count();
+    (median(&rel), rel.len() as f64 / gt_pixels.max(1) as f64)
+}
+
+/// The (target, source) pairs of a video evaluation: every `step`-th frame a target, its
+/// sources chosen at `threshold_m` among the loaded frames.
+pub fn video_pairs(sequence: &Sequence, step: usize, threshold_m: f64) -> Vec<(usize, usize)> {
+    let centres: Vec<_> = sequence.frames.iter().map(|f| centre(&f.c2w)).collect();
+    (0..centres.len()).step_by(step).flat_map(|t| select_sources(&centres, t, threshold_m).frames().map(move |s| (t, s))).collect()
+}
+
+/// Per pair of a video: median relative error and coverage of the proposal from the
+/// flows `flows[i]` of `pairs[i]`, with the GT poses.
+pub fn score_video_pairs(sequence: &Sequence, frames: &[Frame], pairs: &[(usize, usize)], flows: &[FlowField]) -> Result<Vec<(f64, f64)>> {
+    pairs
+        .iter()
+        .zip(flows)
+        .map(|(&(t, s), field)| {
+            let (tf, sf) = (&frames[t], &frames[s]);
+            let t_ts = relative_pose(&tf.c2w, &sf.c2w);
+            let view = TwoView { k_target: &tf.intrinsics, k_source: &sf.intrinsics, t_ts: &t_ts };
+            let proposal = flow_to_depth(field, &view, default_sigma(tf.image.width));
+            let gt = sequence.frames[t].ground_truth(tf.image.width, tf.image.height)?.unwrap_or_else(|| crate::grid::Grid::filled(0, 0, 0.0));
+            Ok(median_relative_error(&proposal, &gt, sequence.max_depth_m))
+        })
+        .collect()
+}
+
+/// Runs the whole depth benchmark and returns its printed report.
+pub fn run(data_root: &Path, flow: &dyn FlowEstimator, threads: usize) -> Result<String> {
+    let mut out = String::new();
+    if !data_root.join("middlebury_stereo_2014").exists() {
+        return Ok(format!("depth benchmark data not found under {}: skipped\n", data_root.display()));
+    }
+    let _ = writeln!(out, "## Stereo pairs as two-view windows (built-in flow `{}`, known geometry, no refinement)\n", flow.name());
+    let _ = writeln!(out, "| pair | GT pixels with conf >= 0.5 | abs_rel metric | abs_rel median-scaled |\n|---|---|---|---|");
+    for (name, pair) in stereo_pairs(data_root)? {
+        let s = score_stereo(name, &pair, &stereo_proposal(&pair, flow)?);
+        let _ = writeln!(out, "| {} | {:.1}% | {:.4} | {:.4} |", s.name, 100.0 * s.coverage, s.abs_rel_metric, s.abs_rel_median_scaled);
+    }
+    let kitti = kitti_odometry::load(&data_root.join("kitti_odometry/KITTI_sequence_1"))?;
+    let frames = kitti.frames.iter().map(|f| f.load()).collect::<Result<Vec<_>>>()?;
+    let r = refine_from_perturbed(&frames, kitti.scene.min_baseline_m(), 1.0, 5.0, flow, 7)?;
+    let rot: Vec<f64> = r.errors.iter().map(|e| e.0).collect();
+    let dir: Vec<f64> = r.errors.iter().map(|e| e.1).collect();
+    let _ = writeln!(
+        out,
+        "\n## Pose refinement, KITTI odometry (GT poses perturbed by 1 deg rotation and 5 deg translation direction)\n\n\
+         {} target/source pairs: median error after refinement {:.3} deg rotation, {:.3} deg translation direction \
+         (max {:.3} / {:.3})",
+        r.pairs,
+        median(&rot),
+        median(&dir),
+        rot.iter().fold(0.0f64, |a, &b| a.max(b)),
+        dir.iter().fold(0.0f64, |a, &b| a.max(b)),
+    );
+    let root = data_root.join("seven_scenes/redkitchen");
+    let sequence = seven_scenes::load(&root, 200..300)?;
+    let frames = sequence.frames.iter().map(|f| f.load()).collect::<Result<Vec<_>>>()?;
+    let pairs = video_pairs(&sequence, 5, sequence.scene.min_baseline_m());
+    let ours: Vec<FlowField> = pairs
+        .iter()
+        .map(|&(t, s)| {
+            let prior = PosePrior { k_target: frames[t].intrinsics, k_source: frames[s].intrinsics, t_ts: relative_pose(&frames[t].c2w, &frames[s].c2w) };
+            flow.estimate(&frames[t].image, &frames[s].image, Some(&prior))
+        })
+        .collect::<Result<_>>()?;
+    let score = |flows: &[FlowField]| -> Result<(f64, f64)> {
+        let per_pair = score_video_pairs(&sequence, &frames, &pairs, flows)?;
+        Ok((median(&per_pair.iter().map(|p| p.0).collect::<Vec<_>>()), median(&per_pair.iter().map(|p| p.1).collect::<Vec<_>>())))
+    };
+    let (ours_err, ours_cov) = score(&ours)?;
+    let _ = writeln!(
+        out,
+        "\n## 7-Scenes redkitchen 200-299 (every 5th frame a target, sources at T = 0.12 m, GT poses)\n\n\
+         | flow | pairs | median over pairs of the median relative depth error | median coverage |\n|---|---|---|---|\n\
+         | built-in `{}` (with pose prior) | {} | {ours_err:.4} | {:.1}% |",
+        flow.name(),
+        pairs.len(),
+        100.0 * ours_cov
+    );
+    let specs: Vec<(String, &Path, &Path)> =
+        pairs.iter().map(|&(t, s)| (format!("{t}_{s}"), sequence.frames[t].image.as_path(), sequence.frames[s].image.as_path())).collect();
+    match super::flow::opencv_dis(&specs, &["medium"], threads, 1, 0) {
+        Ok(runs) => {
+            let flows: Vec<FlowField> = runs.into_iter().filter_map(|mut r| r.remove("medium").map(|f| f.0)).collect();
+            let (dis_err, dis_cov) = score(&flows)?;
+            let _ = writeln!(out, "| OpenCV DIS MEDIUM (no prior) | {} | {dis_err:.4} | {:.1}% |", pairs.len(), 100.0 * dis_cov);
+            let _ = writeln!(out, "\nratio built-in / DIS MEDIUM: {:.3}", ours_err / dis_err);
+        }
+        Err(e) => {
+            let _ = writeln!(out, "\nOpenCV DIS MEDIUM could not run: {e}");
+        }
+    }
+    Ok(out)
+}
