@@ -12,7 +12,11 @@ use flowdepth::io::write_flow;
 use flowdepth::flow::builtin::{BuiltinFlow, Preset};
 use flowdepth::flow::onnx::{OnnxFlow, OnnxFlowOptions};
 use flowdepth::flow::supplied::FlowDir;
-use flowdepth::fusion::FusionMode;
+use flowdepth::fusion::onnx::{OnnxFusion, OnnxFusionOptions};
+use flowdepth::fusion::{FusionMode, Fusions};
+use flowdepth::outputs::OutputOptions;
+use flowdepth::eval::datasets;
+use flowdepth::eval::fusion_data::{self, ExportSettings, ExportSource, PoseNoise};
 use flowdepth::{bench, manifest, outputs, pipeline};
 
 #[derive(Parser)]
@@ -41,9 +45,11 @@ enum Command {
         flow_dir: Option<PathBuf>,
         #[command(flatten)]
         flow: FlowArgs,
-        /// How the proposals are fused: `none` keeps the most confident proposal per pixel.
-        #[arg(long, env = "FLOWDEPTH_FUSION", default_value = "none", value_parser = parse_enum::<FusionMode>)]
-        fusion: FusionMode,
+        #[command(flatten)]
+        fusion: FusionArgs,
+        /// Also write each target's fusion input: `<name>.slot<k>.depth.npy` / `.conf.npy`.
+        #[arg(long, env = "FLOWDEPTH_DUMP_PROPOSALS")]
+        dump_proposals: bool,
     },
     /// Optical flow from image A (target) to image B (source).
     Flow {
@@ -55,6 +61,25 @@ enum Command {
         /// Also write a Middlebury colour-wheel picture of the flow here (PNG).
         #[arg(long)]
         viz: Option<PathBuf>,
+        #[command(flatten)]
+        flow: FlowArgs,
+    },
+    /// Write training samples for the fusion network (training/train_fusion.py): the
+    /// pipeline's proposal slots with the RGB target and ground-truth depth.
+    ExportFusionData {
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+        /// What to export, repeatable: `seven_scenes:ROOT:A..B[:STEP]`,
+        /// `icl_nuim:ROOT:A..B[:STEP]` (ROOT holds image/, depth/ and the .log trajectory)
+        /// or `synthetic:COUNT`.
+        #[arg(long = "source", required = true)]
+        sources: Vec<String>,
+        /// Random pose noise of the source frames, `DEG,M` (up to DEG degrees, M metres).
+        #[arg(long, default_value = "1,0.05", value_parser = PoseNoise::parse)]
+        pose_noise: PoseNoise,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
         #[command(flatten)]
         flow: FlowArgs,
     },
@@ -80,6 +105,35 @@ struct FlowArgs {
     /// The ONNX Runtime library (default: found under .deps/onnxruntime, see README).
     #[arg(long, env = "FLOWDEPTH_ONNXRUNTIME_LIB")]
     onnxruntime_lib: Option<PathBuf>,
+}
+
+/// Which fusion runs.
+#[derive(Args)]
+struct FusionArgs {
+    /// `none` (the most confident proposal per pixel), `classical` or `onnx` (the network);
+    /// default: `onnx` when the fusion model loads, else `classical`.
+    #[arg(long, env = "FLOWDEPTH_FUSION", value_parser = parse_enum::<FusionMode>)]
+    fusion: Option<FusionMode>,
+    /// The fusion network (with its sidecar `<model>.json`).
+    #[arg(long, env = "FLOWDEPTH_FUSION_MODEL", default_value = "models/fusion.onnx")]
+    fusion_model: PathBuf,
+}
+
+impl FusionArgs {
+    /// The fusions, with the network loaded unless `none` or `classical` was asked for.
+    /// A missing default model falls back to classical fusion with a warning; a model that
+    /// exists but does not load is an error.
+    fn fusions(&self, threads: usize, onnxruntime_lib: Option<&Path>) -> flowdepth::Result<Fusions> {
+        if matches!(self.fusion, Some(FusionMode::None | FusionMode::Classical)) {
+            return Ok(Fusions::new(None));
+        }
+        if !self.fusion_model.is_file() && self.fusion.is_none() {
+            eprintln!("flowdepth: warning: no fusion model at {}: using classical fusion", self.fusion_model.display());
+            return Ok(Fusions::new(None));
+        }
+        let options = OnnxFusionOptions { sessions: 1, intra_threads: threads, onnxruntime_lib: onnxruntime_lib.map(Path::to_path_buf) };
+        Ok(Fusions::new(Some(OnnxFusion::load(&self.fusion_model, &options)?)))
+    }
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -128,6 +182,24 @@ enum BenchCommand {
         #[arg(long, default_value = "medium")]
         preset: Preset,
     },
+    /// The fusion ablation on the held-out 7-Scenes and ICL-NUIM frames.
+    Fusion {
+        /// The shared data folder.
+        #[arg(long, env = "FLOWDEPTH_DATA", default_value = "../shared/data")]
+        data: PathBuf,
+        /// Every STEP-th frame is a target.
+        #[arg(long, default_value_t = 2)]
+        step: usize,
+        #[command(flatten)]
+        fusion: FusionArgs,
+    },
+    /// End-to-end latency of one target with 2 sources at 376x1241 and 640x480.
+    Pipeline {
+        #[arg(long, default_value_t = 15)]
+        runs: usize,
+        #[command(flatten)]
+        fusion: FusionArgs,
+    },
 }
 
 /// Parses a core enum by its serde name (`none`, `outdoor`, ...).
@@ -143,17 +215,31 @@ fn main() -> ExitCode {
         return ExitCode::FAILURE;
     }
     let result = match cli.command {
-        Command::Estimate { window, out, flow_dir, flow, fusion } => match flow_dir {
-            Some(dir) => estimate(&window, &out, &FlowDir { dir }, fusion),
-            None => flow.estimator(threads).and_then(|e| estimate(&window, &out, &e, fusion)),
-        },
+        Command::Estimate { window, out, flow_dir, flow, fusion, dump_proposals } => {
+            fusion.fusions(threads, flow.onnxruntime_lib.as_deref()).and_then(|fusions| {
+                let outputs = OutputOptions { dump_proposals };
+                match flow_dir {
+                    Some(dir) => estimate(&window, &out, &FlowDir { dir }, &fusions, fusion.fusion, &outputs),
+                    None => flow.estimator(threads).and_then(|e| estimate(&window, &out, &e, &fusions, fusion.fusion, &outputs)),
+                }
+            })
+        }
         Command::Flow { a, b, out, viz, flow: args } => {
             args.estimator(threads).and_then(|e| flow(&a, &b, &out, viz.as_deref(), &e))
+        }
+        Command::ExportFusionData { out, sources, pose_noise, seed, flow } => {
+            flow.estimator(threads).and_then(|e| export_fusion_data(&out, &sources, pose_noise, seed, &e))
         }
         Command::Bench { which: BenchCommand::Geometry { runs } } => {
             bench::geometry::run(threads, runs).map(|report| print!("{report}"))
         }
         Command::Bench { which: BenchCommand::Flow { data, runs } } => bench::flow::run(&data, threads, runs).map(|_| ()),
+        Command::Bench { which: BenchCommand::Fusion { data, step, fusion } } => fusion.fusions(threads, None).and_then(|f| {
+            bench::fusion::run(&data, &BuiltinFlow::new(Preset::Medium), f.network(), step.max(1)).map(|report| print!("{report}"))
+        }),
+        Command::Bench { which: BenchCommand::Pipeline { runs, fusion } } => fusion.fusions(threads, None).and_then(|f| {
+            bench::pipeline::run(&BuiltinFlow::new(Preset::Medium), &f, runs.max(1)).map(|report| print!("{report}"))
+        }),
         Command::Bench { which: BenchCommand::Depth { data, preset } } => {
             bench::depth::run(&data, &BuiltinFlow::new(preset), threads).map(|report| print!("{report}"))
         }
@@ -168,16 +254,23 @@ fn main() -> ExitCode {
     }
 }
 
-fn estimate(window_path: &Path, out: &Path, flows: &dyn FlowProvider, fusion: FusionMode) -> flowdepth::Result<()> {
+fn estimate(
+    window_path: &Path,
+    out: &Path,
+    flows: &dyn FlowProvider,
+    fusions: &Fusions,
+    fusion: Option<FusionMode>,
+    outputs: &OutputOptions,
+) -> flowdepth::Result<()> {
     let mut window = manifest::load_window(window_path)?;
-    window.options.fusion = fusion;
+    window.options.fusion = fusion.or(window.options.fusion);
     let in_manifest = |e: Error| match e {
         Error::InvalidInput { field, message } if !field.starts_with("flow[") => Error::file(window_path, format!("{field}: {message}")),
         other => other,
     };
-    let results = pipeline::estimate(&window.frames, window.targets.as_deref(), &window.options, flows)
-        .map_err(in_manifest)?;
-    outputs::write_results(out, &window.frames, &results, &window.options)
+    let request = pipeline::Request { frames: &window.frames, targets: window.targets.as_deref(), options: &window.options, external: &window.external };
+    let results = pipeline::estimate(&request, flows, fusions).map_err(in_manifest)?;
+    outputs::write_results(out, &window.frames, &results, &window.options, outputs)
 }
 
 fn flow(a: &Path, b: &Path, out: &Path, viz: Option<&Path>, estimator: &dyn FlowEstimator) -> flowdepth::Result<()> {
@@ -185,4 +278,53 @@ fn flow(a: &Path, b: &Path, out: &Path, viz: Option<&Path>, estimator: &dyn Flow
     let field = estimator.estimate(&target, &source, None)?;
     write_flow(out, &field)?;
     viz.map_or(Ok(()), |path| write_png_rgb(path, &flow_to_rgb(&field, None)))
+}
+
+fn export_fusion_data(out: &Path, specs: &[String], noise: PoseNoise, seed: u64, flows: &dyn FlowProvider) -> flowdepth::Result<()> {
+    let bad = |spec: &str, why: &str| Error::invalid("--source", format!("{spec:?}: {why}"));
+    let range = |spec: &str, r: &str| -> flowdepth::Result<std::ops::Range<usize>> {
+        let (a, b) = r.split_once("..").ok_or_else(|| bad(spec, "expected a frame range A..B"))?;
+        match (a.parse::<usize>(), b.parse::<usize>()) {
+            (Ok(a), Ok(b)) if a < b => Ok(a..b),
+            _ => Err(bad(spec, "expected a frame range A..B with A < B")),
+        }
+    };
+    let mut sequences = Vec::new();
+    let mut synthetic = Vec::new();
+    for spec in specs {
+        let parts: Vec<&str> = spec.split(':').collect();
+        match parts.as_slice() {
+            ["synthetic", n] => synthetic.push(n.parse::<usize>().map_err(|_| bad(spec, "expected synthetic:COUNT"))?),
+            [kind @ ("seven_scenes" | "icl_nuim"), root, frames, rest @ ..] => {
+                let step = match rest {
+                    [] => 1,
+                    [s] => s.parse::<usize>().ok().filter(|s| *s > 0).ok_or_else(|| bad(spec, "STEP must be >= 1"))?,
+                    _ => return Err(bad(spec, "too many fields")),
+                };
+                let (root, frames) = (Path::new(root), range(spec, frames)?);
+                let sequence = if *kind == "seven_scenes" {
+                    datasets::seven_scenes::load(root, frames.clone())?
+                } else {
+                    let log = std::fs::read_dir(root)
+                        .map_err(|e| Error::file(root, e))?
+                        .filter_map(|e| e.ok().map(|e| e.path()))
+                        .find(|p| p.extension().is_some_and(|x| x == "log"))
+                        .ok_or_else(|| Error::file(root, "no .log trajectory in this folder"))?;
+                    datasets::icl_nuim::load(root, &log, frames.clone())?
+                };
+                let targets: Vec<usize> = (0..sequence.frames.len()).step_by(step).collect();
+                sequences.push((kind.to_string(), sequence, targets));
+            }
+            _ => return Err(bad(spec, "expected seven_scenes:ROOT:A..B[:STEP], icl_nuim:ROOT:A..B[:STEP] or synthetic:COUNT")),
+        }
+    }
+    let mut sources: Vec<ExportSource> = sequences
+        .iter()
+        .map(|(label, sequence, targets)| ExportSource::Sequence { label, sequence, targets: targets.clone() })
+        .collect();
+    sources.extend(synthetic.into_iter().map(|count| ExportSource::Synthetic { count }));
+    let settings = ExportSettings { flows, noise, seed, refine: true };
+    let n = fusion_data::export(out, &sources, &settings)?;
+    println!("wrote {n} samples to {}", out.display());
+    Ok(())
 }

@@ -13,20 +13,24 @@
 //! A frame gives its pose either as `c2w` (camera-to-world, X_world = T X_cam) or as
 //! `w2c`. `targets` is optional (default: every frame with a source).
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
 use crate::camera::{Intrinsics, PoseConvention, pose_from_rows, to_camera_to_world};
 use crate::error::{Error, Result};
-use crate::io::image::read_image;
-use crate::pipeline::{Frame, Options};
+use crate::grid::ScalarMap;
+use crate::io::{depth::read_depth_png, image::read_image, npy::read_npy_map};
+use crate::pipeline::{ExternalProposal, Frame, Options};
 
-/// A loaded window: frames with decoded images, target indices and options.
+/// A loaded window: frames with decoded images, target indices, external proposals by
+/// frame index, and options.
 #[derive(Debug, Clone)]
 pub struct Window {
     pub frames: Vec<Frame>,
     pub targets: Option<Vec<usize>>,
+    pub external: BTreeMap<usize, Vec<ExternalProposal>>,
     pub options: Options,
 }
 
@@ -50,6 +54,29 @@ struct FrameEntry {
     c2w: Option<[[f64; 4]; 4]>,
     #[serde(default)]
     w2c: Option<[[f64; 4]; 4]>,
+    #[serde(default)]
+    proposals: Vec<ProposalEntry>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ProposalEntry {
+    depth: PathBuf,
+    #[serde(default)]
+    depth_scale: Option<f32>,
+    #[serde(default)]
+    confidence: Option<PathBuf>,
+}
+
+/// A depth map file: NPY in metres, or a 16-bit PNG with its scale.
+fn read_depth_file(path: &Path, scale: Option<f32>, field: &str) -> Result<ScalarMap> {
+    match (path.extension().and_then(|e| e.to_str()), scale) {
+        (Some("npy"), None) => read_npy_map(path),
+        (Some("png"), Some(scale)) if scale > 0.0 && scale.is_finite() => read_depth_png(path, scale),
+        (Some("png"), _) => Err(Error::invalid(format!("{field}.depth_scale"), "a 16-bit PNG depth needs a positive depth_scale (stored value per metre)")),
+        (Some("npy"), Some(_)) => Err(Error::invalid(format!("{field}.depth_scale"), "only for PNG depth: an NPY holds metres")),
+        _ => Err(Error::file(path, "unknown depth format: expected .npy (float32 metres) or .png (16-bit, with depth_scale)")),
+    }
 }
 
 /// Reads and validates a manifest and decodes its images. Every error names the file
@@ -84,6 +111,25 @@ pub fn load_window(path: &Path) -> Result<Window> {
         })
         .collect::<Result<Vec<_>>>()
         .map_err(in_manifest)?;
+    let mut external = BTreeMap::new();
+    for (i, f) in manifest.frames.iter().enumerate() {
+        let proposals = f
+            .proposals
+            .iter()
+            .enumerate()
+            .map(|(k, p)| {
+                let field = format!("frames[{i}].proposals[{k}]");
+                Ok(ExternalProposal {
+                    depth: read_depth_file(&base.join(&p.depth), p.depth_scale, &field)?,
+                    confidence: p.confidence.as_ref().map(|c| read_npy_map(base.join(c))).transpose()?,
+                })
+            })
+            .collect::<Result<Vec<_>>>()
+            .map_err(in_manifest)?;
+        if !proposals.is_empty() {
+            external.insert(i, proposals);
+        }
+    }
     let targets = manifest
         .targets
         .map(|names| {
@@ -98,7 +144,7 @@ pub fn load_window(path: &Path) -> Result<Window> {
                 .collect::<Result<Vec<_>>>()
         })
         .transpose()?;
-    Ok(Window { frames, targets, options: manifest.options })
+    Ok(Window { frames, targets, external, options: manifest.options })
 }
 
 /// "frames[2].intrinsics: unknown field `fz`, expected one of ... at line 4 column 9".

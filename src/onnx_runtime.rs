@@ -19,9 +19,10 @@
 //! a later [`init`] naming another file is an error (the process cannot swap it).
 
 use std::path::{Path, PathBuf};
-use std::sync::{Mutex, OnceLock};
+use std::sync::{Condvar, Mutex, OnceLock};
 
 use ort::environment::Environment;
+use ort::session::Session;
 
 use crate::error::{Error, Result};
 
@@ -201,6 +202,76 @@ fn same_file(a: &Path, b: &Path) -> bool {
     match (a.canonicalize(), b.canonicalize()) {
         (Ok(a), Ok(b)) => a == b,
         _ => a == b,
+    }
+}
+
+/// Opens `count` sessions of the ONNX model at `model` (`what` names it in errors, e.g.
+/// "ONNX flow model"), initialising the runtime first ([`init`] with `lib`);
+/// `intra_threads` 0 lets ONNX Runtime choose.
+pub fn open_sessions(model: &Path, what: &str, count: usize, intra_threads: usize, lib: Option<&Path>) -> Result<Vec<Session>> {
+    let runtime = init(lib)?;
+    let bytes = std::fs::read(model).map_err(|e| match e.kind() {
+        std::io::ErrorKind::NotFound => Error::file(model, format!("{what} not found")),
+        _ => Error::file(model, format!("cannot read the {what}: {e}")),
+    })?;
+    let ort_err = |e: &dyn std::fmt::Display| Error::file(model, format!("ONNX Runtime cannot open this {what}: {e}"));
+    (0..count.max(1))
+        .map(|_| {
+            let mut builder = Session::builder(runtime.environment()).map_err(|e| ort_err(&e))?;
+            if intra_threads > 0 {
+                builder = builder.with_intra_threads(intra_threads).map_err(|e| ort_err(&e))?;
+            }
+            builder.commit_from_memory(&bytes).map_err(|e| ort_err(&e))
+        })
+        .collect()
+}
+
+/// A fixed set of sessions; `checkout` waits for a free one and the guard puts it back.
+pub struct SessionPool {
+    free: Mutex<Vec<Session>>,
+    returned: Condvar,
+}
+
+impl SessionPool {
+    pub fn new(sessions: Vec<Session>) -> Self {
+        SessionPool { free: Mutex::new(sessions), returned: Condvar::new() }
+    }
+
+    pub fn checkout(&self) -> PooledSession<'_> {
+        let mut free = self.free.lock().unwrap_or_else(|p| p.into_inner());
+        loop {
+            if let Some(session) = free.pop() {
+                return PooledSession { pool: self, session: Some(session) };
+            }
+            free = self.returned.wait(free).unwrap_or_else(|p| p.into_inner());
+        }
+    }
+}
+
+pub struct PooledSession<'p> {
+    pool: &'p SessionPool,
+    session: Option<Session>,
+}
+
+impl std::ops::Deref for PooledSession<'_> {
+    type Target = Session;
+    fn deref(&self) -> &Session {
+        self.session.as_ref().expect("session present until drop")
+    }
+}
+
+impl std::ops::DerefMut for PooledSession<'_> {
+    fn deref_mut(&mut self) -> &mut Session {
+        self.session.as_mut().expect("session present until drop")
+    }
+}
+
+impl Drop for PooledSession<'_> {
+    fn drop(&mut self) {
+        if let Some(session) = self.session.take() {
+            self.pool.free.lock().unwrap_or_else(|p| p.into_inner()).push(session);
+            self.pool.returned.notify_one();
+        }
     }
 }
 

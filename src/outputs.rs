@@ -10,7 +10,15 @@ use serde::Serialize;
 use crate::camera::pose_to_rows;
 use crate::error::{Error, Result};
 use crate::io::{image::encode_png_rgb, npy::encode_npy_map, viz::depth_to_rgb};
+use crate::fusion::FusionMode;
 use crate::pipeline::{Direction, Frame, Options, TargetResult, Timings};
+
+/// What to write besides depth, confidence and the picture.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct OutputOptions {
+    /// Each target's fusion input: `<name>.slot<k>.depth.npy` and `.conf.npy`.
+    pub dump_proposals: bool,
+}
 
 /// `results.json`.
 #[derive(Debug, Serialize)]
@@ -28,6 +36,7 @@ pub struct TargetSummary {
     pub width: usize,
     pub height: usize,
     pub sigma: f64,
+    pub fusion: FusionMode,
     /// Fraction of pixels with depth after fusion.
     pub coverage: f64,
     pub files: TargetFiles,
@@ -40,6 +49,9 @@ pub struct TargetFiles {
     pub depth: String,
     pub confidence: String,
     pub viz: String,
+    /// The fusion input slots (with --dump-proposals): (depth, confidence) file names.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub slots: Vec<[String; 2]>,
 }
 
 #[derive(Debug, Serialize)]
@@ -70,7 +82,7 @@ pub struct RefinementSummary {
 }
 
 /// The JSON summary of a window's results.
-pub fn summarize<'a>(frames: &[Frame], results: &[TargetResult], options: &'a Options) -> Summary<'a> {
+pub fn summarize<'a>(frames: &[Frame], results: &[TargetResult], options: &'a Options, outputs: &OutputOptions) -> Summary<'a> {
     let targets = results
         .iter()
         .map(|r| {
@@ -81,12 +93,18 @@ pub fn summarize<'a>(frames: &[Frame], results: &[TargetResult], options: &'a Op
                     depth: format!("{name}.depth.npy"),
                     confidence: format!("{name}.conf.npy"),
                     viz: format!("{name}.viz.png"),
+                    slots: if outputs.dump_proposals {
+                        (0..r.slots.len()).map(|k| [format!("{name}.slot{k}.depth.npy"), format!("{name}.slot{k}.conf.npy")]).collect()
+                    } else {
+                        Vec::new()
+                    },
                 },
                 name,
                 index: r.index,
                 width: r.depth.width,
                 height: r.depth.height,
                 sigma: r.sigma,
+                fusion: r.fusion,
                 coverage: covered as f64 / r.depth.len().max(1) as f64,
                 sources: r
                     .sources
@@ -119,14 +137,18 @@ pub fn summarize<'a>(frames: &[Frame], results: &[TargetResult], options: &'a Op
 }
 
 /// Writes every output file of `results` into `dir` (created if needed), all or nothing.
-pub fn write_results(dir: &Path, frames: &[Frame], results: &[TargetResult], options: &Options) -> Result<()> {
-    let summary = summarize(frames, results, options);
+pub fn write_results(dir: &Path, frames: &[Frame], results: &[TargetResult], options: &Options, outputs: &OutputOptions) -> Result<()> {
+    let summary = summarize(frames, results, options, outputs);
     let mut files: Vec<(String, Vec<u8>)> = Vec::new();
     for (r, t) in results.iter().zip(&summary.targets) {
         files.push((t.files.depth.clone(), encode_npy_map(&r.depth)));
         files.push((t.files.confidence.clone(), encode_npy_map(&r.confidence)));
         let viz = encode_png_rgb(&depth_to_rgb(&r.depth, None)).map_err(|e| Error::Internal(format!("viz PNG: {e}")))?;
         files.push((t.files.viz.clone(), viz));
+        for (slot, [depth, conf]) in r.slots.iter().zip(&t.files.slots) {
+            files.push((depth.clone(), encode_npy_map(&slot.depth)));
+            files.push((conf.clone(), encode_npy_map(&slot.confidence)));
+        }
     }
     let json = serde_json::to_vec_pretty(&summary).map_err(|e| Error::Internal(format!("results.json: {e}")))?;
     files.push(("results.json".into(), json));

@@ -6,6 +6,7 @@
 //! compute the flow-to-depth proposals ([`crate::proposal`]) and fuse them
 //! ([`crate::fusion`]).
 
+use std::collections::BTreeMap;
 use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
@@ -13,8 +14,9 @@ use serde::{Deserialize, Serialize};
 use crate::camera::{Intrinsics, Pose, centre, relative_pose};
 use crate::error::{Error, Result};
 use crate::flow::{FlowProvider, PosePrior};
-use crate::fusion::{self, FusionMode};
-use crate::grid::{FlowField, RgbImage, ScalarMap};
+use crate::fusion::{DEFAULT_EXTERNAL_CONFIDENCE, FusionMode, Fusions, SLOTS};
+use crate::fusion::Fusion;
+use crate::grid::{FlowField, Grid, RgbImage, ScalarMap};
 use crate::proposal::{Proposal, TwoView, default_sigma, flow_to_depth};
 use crate::refine::{RefineOptions, Refinement, refine_pose};
 use crate::select::{ScenePreset, Sources, select_sources};
@@ -41,7 +43,9 @@ pub struct Options {
     /// Refine each relative pose before computing its proposal (paper eq. 4).
     pub refine: bool,
     pub refine_options: RefineOptions,
-    pub fusion: FusionMode,
+    /// Which fusion combines the proposals; default: the network where one is loaded,
+    /// else classical fusion.
+    pub fusion: Option<FusionMode>,
 }
 
 impl Default for Options {
@@ -52,7 +56,7 @@ impl Default for Options {
             sigma: None,
             refine: true,
             refine_options: RefineOptions::default(),
-            fusion: FusionMode::default(),
+            fusion: None,
         }
     }
 }
@@ -114,12 +118,35 @@ pub struct Timings {
     pub total_ms: f64,
 }
 
+/// A depth map from another method for a target ("external proposal"), with its
+/// confidence or without (then [`DEFAULT_EXTERNAL_CONFIDENCE`] where it has depth).
+#[derive(Debug, Clone)]
+pub struct ExternalProposal {
+    pub depth: ScalarMap,
+    pub confidence: Option<ScalarMap>,
+}
+
+/// A window and what to do with it.
+#[derive(Debug, Clone, Copy)]
+pub struct Request<'a> {
+    pub frames: &'a [Frame],
+    /// Frames to estimate depth for; `None`: every frame with a source.
+    pub targets: Option<&'a [usize]>,
+    pub options: &'a Options,
+    /// External proposals by target frame index.
+    pub external: &'a BTreeMap<usize, Vec<ExternalProposal>>,
+}
+
 /// Depth and confidence for one target frame.
 #[derive(Debug, Clone)]
 pub struct TargetResult {
     pub index: usize,
     pub depth: ScalarMap,
     pub confidence: ScalarMap,
+    /// The fusion that made `depth`.
+    pub fusion: FusionMode,
+    /// The fusion input: flow proposals (by increasing baseline), then external ones.
+    pub slots: Vec<Proposal>,
     pub sources: Vec<SourceResult>,
     /// Sigma used for the confidences, pixels.
     pub sigma: f64,
@@ -193,20 +220,42 @@ pub fn plan(frames: &[Frame], targets: Option<&[usize]>, options: &Options) -> R
 }
 
 /// Runs the pipeline on every planned target.
-pub fn estimate(frames: &[Frame], targets: Option<&[usize]>, options: &Options, flows: &dyn FlowProvider) -> Result<Vec<TargetResult>> {
-    plan(frames, targets, options)?
-        .into_iter()
-        .map(|(target, sources)| estimate_target(frames, target, sources, options, flows))
+pub fn estimate(request: &Request, flows: &dyn FlowProvider, fusions: &Fusions) -> Result<Vec<TargetResult>> {
+    let plan = plan(request.frames, request.targets, request.options)?;
+    for (&target, proposals) in request.external {
+        check_external(request.frames, target, proposals)?;
+    }
+    let fusion = fusions.get(request.options.fusion)?;
+    plan.into_iter()
+        .map(|(target, sources)| {
+            let external = request.external.get(&target).map_or(&[][..], Vec::as_slice);
+            estimate_target(request.frames, target, sources, external, request.options, flows, fusion)
+        })
         .collect()
 }
 
-fn estimate_target(frames: &[Frame], target: usize, sources: Sources, options: &Options, flows: &dyn FlowProvider) -> Result<TargetResult> {
+fn estimate_target(
+    frames: &[Frame],
+    target: usize,
+    sources: Sources,
+    external: &[ExternalProposal],
+    options: &Options,
+    flows: &dyn FlowProvider,
+    fusion: &dyn Fusion,
+) -> Result<TargetResult> {
     let started = Instant::now();
     let tf = &frames[target];
     let (w, h) = (tf.image.width, tf.image.height);
     let sigma = options.sigma.unwrap_or_else(|| default_sigma(w));
+    let n_sources = sources.frames().count();
+    if n_sources + external.len() > SLOTS {
+        return Err(Error::invalid(
+            format!("frames[{target}].proposals"),
+            format!("{n_sources} flow proposals and {} external ones exceed the {SLOTS} proposal slots", external.len()),
+        ));
+    }
     let mut timings = Timings::default();
-    let mut proposals = Vec::new();
+    let mut flow_slots = Vec::new();
     let mut results = Vec::new();
     for (source, direction) in sources.back.map(|s| (s, Direction::Back)).into_iter().chain(sources.fwd.map(|s| (s, Direction::Fwd))) {
         let sf = &frames[source];
@@ -237,13 +286,54 @@ fn estimate_target(frames: &[Frame], target: usize, sources: Sources, options: &
             refinement,
             valid_fraction: valid as f64 / (w * h).max(1) as f64,
         });
-        proposals.push(proposal);
+        flow_slots.push(proposal);
     }
+    // Flow proposals by increasing baseline, then the external ones.
+    let mut order: Vec<usize> = (0..results.len()).collect();
+    order.sort_by(|&a, &b| results[a].baseline_m.total_cmp(&results[b].baseline_m));
+    let mut slots: Vec<Proposal> = order.iter().map(|&i| flow_slots[i].clone()).collect();
+    slots.extend(external.iter().map(|e| Proposal {
+        confidence: e.confidence.clone().unwrap_or_else(|| Grid {
+            width: w,
+            height: h,
+            data: e.depth.data.iter().map(|&d| if d > 0.0 { DEFAULT_EXTERNAL_CONFIDENCE } else { 0.0 }).collect(),
+        }),
+        depth: e.depth.clone(),
+    }));
     let clock = Instant::now();
-    let Proposal { depth, confidence } = fusion::fuse(options.fusion, &tf.image, &proposals);
+    let Proposal { depth, confidence } = fusion.fuse(&tf.image, &slots)?;
     timings.fusion_ms = ms(clock);
     timings.total_ms = ms(started);
-    Ok(TargetResult { index: target, depth, confidence, sources: results, sigma, timings })
+    Ok(TargetResult { index: target, depth, confidence, fusion: fusion.mode(), slots, sources: results, sigma, timings })
+}
+
+/// External proposals must have the target's size, depths finite and >= 0, confidences
+/// in [0, 1].
+fn check_external(frames: &[Frame], target: usize, proposals: &[ExternalProposal]) -> Result<()> {
+    let Some(tf) = frames.get(target) else {
+        return Err(Error::invalid("proposals", format!("external proposals for frame {target}, but the window has {} frames", frames.len())));
+    };
+    for (k, p) in proposals.iter().enumerate() {
+        let field = format!("frames[{target}].proposals[{k}]");
+        let maps = std::iter::once(("depth", &p.depth)).chain(p.confidence.as_ref().map(|c| ("confidence", c)));
+        for (what, map) in maps {
+            if !map.same_size(&tf.image) || map.data.len() != map.width * map.height {
+                return Err(Error::invalid(
+                    format!("{field}.{what}"),
+                    format!("is {}x{} but frame '{}' is {}x{}", map.width, map.height, tf.name, tf.image.width, tf.image.height),
+                ));
+            }
+            let bad = |v: f32| if what == "depth" { !(v.is_finite() && v >= 0.0) } else { !(0.0..=1.0).contains(&v) };
+            if let Some(i) = map.data.iter().position(|&v| bad(v)) {
+                let want = if what == "depth" { "a finite depth >= 0 (0 = no depth)" } else { "a confidence in [0, 1]" };
+                return Err(Error::invalid(
+                    format!("{field}.{what}"),
+                    format!("{} at row {}, column {} is not {want}", map.data[i], i / map.width, i % map.width),
+                ));
+            }
+        }
+    }
+    Ok(())
 }
 
 /// A flow must have the target's size and finite values.

@@ -435,11 +435,11 @@ fn a_corrupt_model_file_is_a_clear_error() {
     let err = OnnxFlow::load(&staged.model, &OnnxFlowOptions::default()).unwrap_err();
     assert!(matches!(err, Error::File { .. }), "{err:?}");
     let msg = err.to_string();
-    assert!(msg.contains("linear_flow.onnx") && msg.contains("ONNX Runtime cannot open this model"), "{msg}");
+    assert!(msg.contains("linear_flow.onnx") && msg.contains("ONNX Runtime cannot open this ONNX flow model"), "{msg}");
     // An empty file too.
     std::fs::write(&staged.model, b"").unwrap();
     let msg = load_err(&staged.model, &OnnxFlowOptions::default());
-    assert!(msg.contains("cannot open this model"), "{msg}");
+    assert!(msg.contains("cannot open this ONNX flow model"), "{msg}");
 }
 
 #[test]

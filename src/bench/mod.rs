@@ -3,7 +3,9 @@
 
 pub mod flow;
 pub mod depth;
+pub mod fusion;
 pub mod geometry;
+pub mod pipeline;
 
 /// Median of a non-empty list of timings (mean of the two middle values for an even count).
 pub fn median(values: &[f64]) -> f64 {

@@ -47,7 +47,6 @@
 
 use std::borrow::Cow;
 use std::path::{Path, PathBuf};
-use std::sync::{Condvar, Mutex};
 
 use ort::session::Session;
 use ort::value::{Outlet, Tensor, TensorElementType, ValueType};
@@ -55,8 +54,8 @@ use serde::{Deserialize, Serialize};
 
 use super::{FlowEstimator, PosePrior};
 use crate::error::{Error, Result};
-use crate::grid::{FlowField, Grid, RgbImage};
-use crate::onnx_runtime;
+use crate::grid::{FlowField, Grid, RgbImage, Tap};
+use crate::onnx_runtime::{self, SessionPool};
 
 /// How to build the estimator: pool size, threads, where the sidecar and the runtime are.
 #[derive(Debug, Clone)]
@@ -321,26 +320,10 @@ impl OnnxFlow {
             ));
         }
         let config = OnnxFlowConfig::read(&config_path)?;
-        let runtime = onnx_runtime::init(options.onnxruntime_lib.as_deref())?;
-        let bytes =
-            std::fs::read(model).map_err(|e| Error::file(model, format!("cannot read the ONNX flow model: {e}")))?;
-        let open = || -> Result<Session> {
-            let ort_err =
-                |e: &dyn std::fmt::Display| Error::file(model, format!("ONNX Runtime cannot open this model: {e}"));
-            let mut builder = Session::builder(runtime.environment()).map_err(|e| ort_err(&e))?;
-            if options.intra_threads > 0 {
-                builder = builder.with_intra_threads(options.intra_threads).map_err(|e| ort_err(&e))?;
-            }
-            builder.commit_from_memory(&bytes).map_err(|e| ort_err(&e))
-        };
-        let first = open()?;
-        let output_name = check_model(&first, &config).map_err(|msg| {
+        let sessions = onnx_runtime::open_sessions(model, "ONNX flow model", options.sessions, options.intra_threads, options.onnxruntime_lib.as_deref())?;
+        let output_name = check_model(&sessions[0], &config).map_err(|msg| {
             Error::file(model, format!("model does not match its sidecar {}: {msg}", config_path.display()))
         })?;
-        let mut sessions = vec![first];
-        for _ in 1..options.sessions {
-            sessions.push(open()?);
-        }
         Ok(OnnxFlow {
             model: model.to_path_buf(),
             config,
@@ -492,23 +475,6 @@ struct Plan {
     ph: usize,
     ox: usize,
     oy: usize,
-}
-
-/// One coordinate of a bilinear resize from `n_in` to `n_out` samples with half-pixel
-/// centres: output `i` reads input position (i + 0.5) * n_in / n_out - 0.5, clamped.
-#[derive(Debug, Clone, Copy)]
-struct Tap {
-    i0: usize,
-    i1: usize,
-    f: f32,
-}
-
-impl Tap {
-    fn new(i: usize, n_out: usize, n_in: usize) -> Tap {
-        let pos = ((i as f64 + 0.5) * n_in as f64 / n_out as f64 - 0.5).clamp(0.0, (n_in - 1) as f64);
-        let i0 = pos.floor() as usize;
-        Tap { i0, i1: (i0 + 1).min(n_in - 1), f: (pos - i0 as f64) as f32 }
-    }
 }
 
 /// Checks the model's inputs and outputs against the sidecar; the flow output's name, or
@@ -668,55 +634,6 @@ impl FlowEstimator for OnnxFlow {
     }
 }
 
-/// A fixed set of sessions; `checkout` waits for a free one and the guard puts it back.
-struct SessionPool {
-    free: Mutex<Vec<Session>>,
-    returned: Condvar,
-}
-
-impl SessionPool {
-    fn new(sessions: Vec<Session>) -> Self {
-        SessionPool { free: Mutex::new(sessions), returned: Condvar::new() }
-    }
-
-    fn checkout(&self) -> PooledSession<'_> {
-        let mut free = self.free.lock().unwrap_or_else(|p| p.into_inner());
-        loop {
-            if let Some(session) = free.pop() {
-                return PooledSession { pool: self, session: Some(session) };
-            }
-            free = self.returned.wait(free).unwrap_or_else(|p| p.into_inner());
-        }
-    }
-}
-
-struct PooledSession<'p> {
-    pool: &'p SessionPool,
-    session: Option<Session>,
-}
-
-impl std::ops::Deref for PooledSession<'_> {
-    type Target = Session;
-    fn deref(&self) -> &Session {
-        self.session.as_ref().expect("session present until drop")
-    }
-}
-
-impl std::ops::DerefMut for PooledSession<'_> {
-    fn deref_mut(&mut self) -> &mut Session {
-        self.session.as_mut().expect("session present until drop")
-    }
-}
-
-impl Drop for PooledSession<'_> {
-    fn drop(&mut self) {
-        if let Some(session) = self.session.take() {
-            self.pool.free.lock().unwrap_or_else(|p| p.into_inner()).push(session);
-            self.pool.returned.notify_one();
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -758,15 +675,4 @@ mod tests {
         }
     }
 
-    #[test]
-    fn taps_are_half_pixel_centred_and_clamped() {
-        let t = Tap::new(0, 4, 8); // output 0 of 4 reads input 0.5
-        assert_eq!((t.i0, t.i1, t.f), (0, 1, 0.5));
-        let t = Tap::new(0, 8, 4); // output 0 of 8 reads input -0.25 -> 0
-        assert_eq!((t.i0, t.i1, t.f), (0, 1, 0.0));
-        let t = Tap::new(7, 8, 4); // reads 3.25 -> 3
-        assert_eq!((t.i0, t.i1, t.f), (3, 3, 0.0));
-        let t = Tap::new(3, 5, 5);
-        assert_eq!((t.i0, t.f), (3, 0.0));
-    }
 }

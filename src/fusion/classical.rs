@@ -4,8 +4,27 @@
 //! convolution with the recursive domain-transform filter (Gastal and Oliveira,
 //! "Domain Transform for Edge-Aware Image and Video Processing", SIGGRAPH 2011).
 
+use super::{Fusion, FusionMode};
+use crate::error::Result;
 use crate::grid::{Grid, RgbImage};
 use crate::proposal::Proposal;
+use rayon::prelude::*;
+
+/// [`fuse_classical`] as a [`Fusion`].
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ClassicalFusion {
+    pub params: ClassicalParams,
+}
+
+impl Fusion for ClassicalFusion {
+    fn mode(&self) -> FusionMode {
+        FusionMode::Classical
+    }
+
+    fn fuse(&self, target: &RgbImage, slots: &[Proposal]) -> Result<Proposal> {
+        Ok(fuse_classical(target, slots, &self.params))
+    }
+}
 
 /// Tuning of the classical fusion.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -18,13 +37,15 @@ pub struct ClassicalParams {
     pub range_sigma: f64,
     /// Filter iterations (each with a smaller spatial sigma).
     pub iterations: usize,
-    /// Summed confidence at which a pixel keeps its own average half-way.
+    /// Summed weight at which a pixel keeps its own average half-way.
     pub own_weight_half: f64,
+    /// A proposal pixel's weight is its confidence to this power.
+    pub confidence_power: f32,
 }
 
 impl Default for ClassicalParams {
     fn default() -> Self {
-        ClassicalParams { min_confidence: 0.05, spatial_fraction: 0.05, range_sigma: 0.12, iterations: 3, own_weight_half: 0.5 }
+        ClassicalParams { min_confidence: 0.05, spatial_fraction: 0.05, range_sigma: 0.12, iterations: 3, own_weight_half: 0.5, confidence_power: 4.0 }
     }
 }
 
@@ -34,39 +55,40 @@ impl Default for ClassicalParams {
 pub fn fuse_classical(target: &RgbImage, proposals: &[Proposal], params: &ClassicalParams) -> Proposal {
     let (w, h) = (target.width, target.height);
     let n = w * h;
-    let mut log_sum = vec![0f64; n];
-    let mut weight = vec![0f64; n];
+    // Per pixel (sum of c ln d, sum of c): filtered together as pairs.
+    let mut sums = vec![[0f32; 2]; n];
     for p in proposals {
-        for i in 0..n {
-            let (d, c) = (p.depth.data[i], p.confidence.data[i]);
+        sums.par_iter_mut().zip(p.depth.data.par_iter().zip(&p.confidence.data)).for_each(|(s, (&d, &c))| {
             if d > 0.0 && d.is_finite() && c >= params.min_confidence {
-                log_sum[i] += c as f64 * (d as f64).ln();
-                weight[i] += c as f64;
+                let weight = c.powf(params.confidence_power);
+                s[0] += weight * d.ln();
+                s[1] += weight;
             }
-        }
+        });
     }
-    if weight.iter().all(|&x| x == 0.0) {
+    if sums.iter().all(|s| s[1] == 0.0) {
         return Proposal { depth: Grid::filled(w, h, 0.0), confidence: Grid::filled(w, h, 0.0) };
     }
-    let own: Vec<f64> = log_sum.iter().zip(&weight).map(|(s, &wt)| if wt > 0.0 { s / wt } else { 0.0 }).collect();
+    let own = sums.clone();
     let transform = DomainTransform::new(target, params.range_sigma);
     let sigma_h = params.spatial_fraction * ((w * w + h * h) as f64).sqrt();
-    let mut num = log_sum.clone();
-    let mut den = weight.clone();
     for k in 0..params.iterations {
         // Gastal and Oliveira's schedule: the variances of the iterations sum to sigma_h^2.
         let m = params.iterations as f64;
         let sigma = sigma_h * 3f64.sqrt() * 2f64.powf(m - k as f64 - 1.0) / (4f64.powf(m) - 1.0).sqrt();
-        transform.filter(&mut num, &mut den, sigma);
+        transform.filter(&mut sums, sigma as f32);
     }
-    let mut depth = vec![0f32; n];
-    let mut conf = vec![0f32; n];
-    for i in 0..n {
-        let filled = if den[i] > 1e-12 { num[i] / den[i] } else { own[i] };
-        let alpha = weight[i] / (weight[i] + params.own_weight_half);
-        depth[i] = (alpha * own[i] + (1.0 - alpha) * filled).exp() as f32;
-        conf[i] = den[i].clamp(0.0, 1.0) as f32;
-    }
+    let half = params.own_weight_half as f32;
+    let (depth, conf): (Vec<f32>, Vec<f32>) = own
+        .par_iter()
+        .zip(&sums)
+        .map(|(o, f)| {
+            let own_log = if o[1] > 0.0 { o[0] / o[1] } else { 0.0 };
+            let filled = if f[1] > 1e-12 { f[0] / f[1] } else { own_log };
+            let alpha = o[1] / (o[1] + half);
+            ((alpha * own_log + (1.0 - alpha) * filled).exp(), f[1].clamp(0.0, 1.0))
+        })
+        .unzip();
     Proposal { depth: Grid { width: w, height: h, data: depth }, confidence: Grid { width: w, height: h, data: conf } }
 }
 
@@ -77,59 +99,58 @@ pub fn fuse_classical(target: &RgbImage, proposals: &[Proposal], params: &Classi
 /// exp(-sqrt(2) |dI| / sigma_r) does not depend on sigma_s, it is computed once.
 struct DomainTransform {
     width: usize,
-    height: usize,
     /// exp(-sqrt(2) |dI| / sigma_r) between each pixel and its left / upper neighbour.
-    edge_x: Vec<f64>,
-    edge_y: Vec<f64>,
+    edge_x: Vec<f32>,
+    edge_y: Vec<f32>,
 }
 
 impl DomainTransform {
     fn new(image: &RgbImage, range_sigma: f64) -> Self {
-        let (w, h) = (image.width, image.height);
-        let edge = |a: &[u8; 3], b: &[u8; 3]| -> f64 {
-            let d = a.iter().zip(b).map(|(x, y)| (*x as f64 - *y as f64).abs()).sum::<f64>() / 255.0;
-            (-(2f64.sqrt()) * d / range_sigma).exp()
+        let w = image.width;
+        let k = -(2f32.sqrt()) / (255.0 * range_sigma as f32);
+        let edge = |a: &[u8; 3], b: &[u8; 3]| -> f32 {
+            let d: f32 = a.iter().zip(b).map(|(x, y)| (*x as f32 - *y as f32).abs()).sum();
+            (k * d).exp()
         };
-        let mut edge_x = vec![1.0; w * h];
-        let mut edge_y = vec![1.0; w * h];
-        for r in 0..h {
-            for c in 0..w {
-                let i = r * w + c;
-                if c > 0 {
-                    edge_x[i] = edge(&image.data[i], &image.data[i - 1]);
-                }
-                if r > 0 {
-                    edge_y[i] = edge(&image.data[i], &image.data[i - w]);
-                }
-            }
-        }
-        DomainTransform { width: w, height: h, edge_x, edge_y }
+        let n = image.data.len();
+        let edge_x = (0..n).into_par_iter().map(|i| if i % w > 0 { edge(&image.data[i], &image.data[i - 1]) } else { 1.0 }).collect();
+        let edge_y = (0..n).into_par_iter().map(|i| if i >= w { edge(&image.data[i], &image.data[i - w]) } else { 1.0 }).collect();
+        DomainTransform { width: w, edge_x, edge_y }
     }
 
-    /// One iteration (horizontal then vertical) with spatial sigma `sigma`, in place, on
-    /// both arrays.
-    fn filter(&self, a: &mut [f64], b: &mut [f64], sigma: f64) {
-        let base = (-(2f64.sqrt()) / sigma).exp();
-        let (w, h) = (self.width, self.height);
-        let mut step = |i: usize, j: usize, edge: f64| {
+    /// One iteration (horizontal then vertical) with spatial sigma `sigma`, in place.
+    fn filter(&self, values: &mut [[f32; 2]], sigma: f32) {
+        let base = (-(2f32.sqrt()) / sigma).exp();
+        let w = self.width;
+        let step = |v: &mut [f32; 2], from: [f32; 2], edge: f32| {
             let f = base * edge;
-            a[i] += f * (a[j] - a[i]);
-            b[i] += f * (b[j] - b[i]);
+            v[0] += f * (from[0] - v[0]);
+            v[1] += f * (from[1] - v[1]);
         };
-        for r in 0..h {
-            let row = r * w;
-            for c in 1..w {
-                step(row + c, row + c - 1, self.edge_x[row + c]);
+        // Rows are independent left-right and right-left.
+        values.par_chunks_mut(w).zip(self.edge_x.par_chunks(w)).for_each(|(row, edges)| {
+            for c in 1..row.len() {
+                let from = row[c - 1];
+                step(&mut row[c], from, edges[c]);
             }
-            for c in (0..w.saturating_sub(1)).rev() {
-                step(row + c, row + c + 1, self.edge_x[row + c + 1]);
+            for c in (0..row.len().saturating_sub(1)).rev() {
+                let from = row[c + 1];
+                step(&mut row[c], from, edges[c + 1]);
+            }
+        });
+        // Top-down and bottom-up, a whole row at a time (independent across columns).
+        let rows = values.len() / w.max(1);
+        for r in 1..rows {
+            let (above, below) = values.split_at_mut(r * w);
+            for ((v, from), &e) in below[..w].iter_mut().zip(&above[(r - 1) * w..]).zip(&self.edge_y[r * w..(r + 1) * w]) {
+                step(v, *from, e);
             }
         }
-        for i in w..w * h {
-            step(i, i - w, self.edge_y[i]);
-        }
-        for i in (0..w * h.saturating_sub(1)).rev() {
-            step(i, i + w, self.edge_y[i + w]);
+        for r in (0..rows.saturating_sub(1)).rev() {
+            let (upper, lower) = values.split_at_mut((r + 1) * w);
+            for ((v, from), &e) in upper[r * w..].iter_mut().zip(&lower[..w]).zip(&self.edge_y[(r + 1) * w..(r + 2) * w]) {
+                step(v, *from, e);
+            }
         }
     }
 }

@@ -1,0 +1,230 @@
+//! `flowdepth bench fusion`: the paper's ablation on held-out real frames (7-Scenes
+//! redkitchen 200-299 and ICL-NUIM 150-210, never trained on). Every row fuses the
+//! proposals of the same targets, computed with the built-in flow from source poses
+//! perturbed by exactly 1 deg and 5 cm (seeded), and is scored with the paper's metrics,
+//! metric and median-scaled (indoor cap 10 m):
+//!
+//! - best single proposal: per target the proposal with the most confident pixels, scored
+//!   on its pixels with confidence >= 0.5 only (with their coverage);
+//! - classical fusion (with refinement);
+//! - network without pose refinement;
+//! - network with refinement;
+//! - network with refinement + an external proposal: a **simulated** external depth (the
+//!   ground truth scaled by a random 0.85-1.15, box-blurred, with 5% multiplicative noise
+//!   and 20% of it cut out in rectangles; no confidence map, so the default 0.5);
+//! - network on RGB alone (the paper's "RGB frames only" row; up to scale, so read its
+//!   median-scaled column).
+//!
+//! Also the mean abs_rel of the network's pixels by decile of its fused confidence.
+
+use std::collections::HashMap;
+use std::fmt::Write as _;
+use std::path::Path;
+use std::sync::Mutex;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::error::Result;
+use crate::eval::datasets::{Sequence, icl_nuim, seven_scenes};
+use crate::eval::fusion_data::{PoseNoise, perturb_frames};
+use crate::eval::metrics::{EvalSettings, Report, image_report, mean_report};
+use crate::flow::{FlowEstimator, FlowProvider, PosePrior};
+use crate::fusion::classical::ClassicalFusion;
+use crate::fusion::onnx::OnnxFusion;
+use crate::fusion::{BestProposal, Fusion, Fusions, FusionMode};
+use crate::grid::{FlowField, Grid, ScalarMap};
+use crate::pipeline::{Frame, Options, Request, estimate};
+use crate::proposal::Proposal;
+
+/// Flows computed once per (target, source) and reused by every row.
+struct CachedFlows<'a> {
+    estimator: &'a dyn FlowEstimator,
+    cache: Mutex<HashMap<(usize, usize), FlowField>>,
+}
+
+impl FlowProvider for CachedFlows<'_> {
+    fn flow(&self, frames: &[Frame], target: usize, source: usize, prior: &PosePrior) -> Result<FlowField> {
+        if let Some(f) = self.cache.lock().unwrap_or_else(|e| e.into_inner()).get(&(target, source)) {
+            return Ok(f.clone());
+        }
+        let flow = self.estimator.estimate(&frames[target].image, &frames[source].image, Some(prior))?;
+        self.cache.lock().unwrap_or_else(|e| e.into_inner()).insert((target, source), flow.clone());
+        Ok(flow)
+    }
+}
+
+/// The simulated external proposal of the module doc.
+pub fn simulated_external(gt: &ScalarMap, rng: &mut impl Rng) -> ScalarMap {
+    let (w, h) = (gt.width, gt.height);
+    let scale: f32 = rng.random_range(0.85..1.15);
+    let radius = 3usize;
+    let mut out = Grid::filled(w, h, 0.0f32);
+    for r in 0..h {
+        for c in 0..w {
+            if gt.data[r * w + c] <= 0.0 {
+                continue;
+            }
+            let (mut sum, mut n) = (0.0f32, 0.0f32);
+            for rr in r.saturating_sub(radius)..(r + radius + 1).min(h) {
+                for cc in c.saturating_sub(radius)..(c + radius + 1).min(w) {
+                    let d = gt.data[rr * w + cc];
+                    if d > 0.0 {
+                        sum += d;
+                        n += 1.0;
+                    }
+                }
+            }
+            let noise = 1.0 + 0.05 * (rng.random::<f32>() * 2.0 - 1.0) * 1.732;
+            out.data[r * w + c] = scale * sum / n * noise;
+        }
+    }
+    // Holes: rectangles until 20% of the image is cut out.
+    let mut cut = 0usize;
+    while cut < w * h / 5 {
+        let (rw, rh) = (rng.random_range(w / 10..w / 4 + 1), rng.random_range(h / 10..h / 4 + 1));
+        let (x0, y0) = (rng.random_range(0..w - rw.min(w - 1)), rng.random_range(0..h - rh.min(h - 1)));
+        for r in y0..(y0 + rh).min(h) {
+            for c in x0..(x0 + rw).min(w) {
+                if out.data[r * w + c] > 0.0 || gt.data[r * w + c] > 0.0 {
+                    cut += 1;
+                }
+                out.data[r * w + c] = 0.0;
+            }
+        }
+    }
+    out
+}
+
+/// Rows of the ablation, in order.
+const ROWS: [&str; 6] = [
+    "best single proposal (conf >= 0.5 px only)",
+    "classical fusion",
+    "network, no pose refinement",
+    "network + refinement",
+    "network + refinement + external (simulated)",
+    "network, RGB only",
+];
+
+/// Scores of one dataset.
+struct Scores {
+    rows: Vec<Vec<Report>>,
+    coverage: Vec<f64>,
+    dense: Vec<bool>,
+    /// Per decile of fused confidence (network + refinement): (sum of abs_rel, pixels).
+    deciles: Vec<(f64, usize)>,
+}
+
+fn masked(p: &Proposal, threshold: f32) -> ScalarMap {
+    Grid { width: p.depth.width, height: p.depth.height, data: p.depth.data.iter().zip(&p.confidence.data).map(|(&d, &c)| if c >= threshold { d } else { 0.0 }).collect() }
+}
+
+fn evaluate(sequence: &Sequence, step: usize, flow: &dyn FlowEstimator, network: Option<&OnnxFusion>, seed: u64) -> Result<Scores> {
+    let frames = sequence.frames.iter().map(|f| f.load()).collect::<Result<Vec<_>>>()?;
+    let settings = EvalSettings::indoor();
+    let noise = PoseNoise { rotation_deg: 1.0, translation_m: 0.05 };
+    let flows = CachedFlows { estimator: flow, cache: Mutex::new(HashMap::new()) };
+    let none = Fusions::new(None);
+    let classical = ClassicalFusion::default();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut scores = Scores { rows: vec![Vec::new(); ROWS.len()], coverage: Vec::new(), dense: vec![true; ROWS.len()], deciles: vec![(0.0, 0); 10] };
+    let mut all_conf: Vec<(f32, f32)> = Vec::new();
+    for t in (0..frames.len()).step_by(step) {
+        let noisy = perturb_frames(&frames, t, &noise, true, &mut rng);
+        let Some(gt) = sequence.frames[t].ground_truth(frames[t].image.width, frames[t].image.height)? else { continue };
+        let run = |refine: bool| -> Result<Option<Vec<Proposal>>> {
+            let options = Options { scene: sequence.scene, refine, fusion: Some(FusionMode::None), ..Options::default() };
+            let external = Default::default();
+            let request = Request { frames: &noisy, targets: Some(&[t]), options: &options, external: &external };
+            match estimate(&request, &flows, &none) {
+                Ok(mut r) => Ok(Some(r.remove(0).slots)),
+                Err(crate::Error::InvalidInput { message, .. }) if message.contains("has no source") => Ok(None),
+                Err(e) => Err(e),
+            }
+        };
+        let Some(slots) = run(true)? else { continue };
+        let unrefined = run(false)?.unwrap_or_default();
+        let image = &frames[t].image;
+        let best = slots.iter().max_by_key(|p| p.confidence.data.iter().filter(|&&c| c >= 0.5).count()).cloned().unwrap_or_else(|| BestProposal.fuse(image, &[]).expect("empty fuse"));
+        let best_depth = masked(&best, 0.5);
+        let gt_px = gt.data.iter().filter(|&&d| d > 0.0).count();
+        scores.coverage.push(best_depth.data.iter().zip(&gt.data).filter(|(d, g)| **d > 0.0 && **g > 0.0).count() as f64 / gt_px.max(1) as f64);
+        let mut preds: Vec<Option<ScalarMap>> = vec![Some(best_depth), Some(classical.fuse(image, &slots)?.depth)];
+        match network {
+            Some(net) => {
+                let with_refine = net.fuse(image, &slots)?;
+                for (p, (&d, &g)) in with_refine.confidence.data.iter().zip(with_refine.depth.data.iter().zip(&gt.data)) {
+                    if g > 0.0 && (g as f64) < settings.max_depth && d > 0.0 {
+                        all_conf.push((*p, (d - g).abs() / g));
+                    }
+                }
+                let mut with_external = slots.clone();
+                let ext = simulated_external(&gt, &mut rng);
+                let conf = Grid { width: ext.width, height: ext.height, data: ext.data.iter().map(|&d| if d > 0.0 { crate::fusion::DEFAULT_EXTERNAL_CONFIDENCE } else { 0.0 }).collect() };
+                with_external.push(Proposal { depth: ext, confidence: conf });
+                preds.push(Some(net.fuse(image, &unrefined)?.depth));
+                preds.push(Some(with_refine.depth));
+                preds.push(Some(net.fuse(image, &with_external)?.depth));
+                preds.push(Some(net.fuse(image, &[])?.depth));
+            }
+            None => preds.extend([None, None, None, None]),
+        }
+        for (i, pred) in preds.into_iter().enumerate() {
+            let Some(pred) = pred else { continue };
+            if i > 0 && pred.data.iter().any(|&d| !(d > 0.0)) {
+                scores.dense[i] = false;
+            }
+            if let Some(r) = image_report(&pred, &gt, &settings)? {
+                scores.rows[i].push(r);
+            }
+        }
+    }
+    // Deciles of confidence.
+    all_conf.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let n = all_conf.len();
+    for (k, chunk) in all_conf.chunks(n.div_ceil(10).max(1)).enumerate() {
+        scores.deciles[k.min(9)] = (chunk.iter().map(|c| c.1 as f64).sum(), chunk.len());
+    }
+    Ok(scores)
+}
+
+/// Runs the ablation on both held-out sets and returns the printed report.
+pub fn run(data_root: &Path, flow: &dyn FlowEstimator, network: Option<&OnnxFusion>, step: usize) -> Result<String> {
+    let mut out = String::new();
+    let kitchen = data_root.join("seven_scenes/redkitchen");
+    if !kitchen.is_dir() {
+        return Ok(format!("fusion benchmark data not found under {}: skipped\n", data_root.display()));
+    }
+    let icl = data_root.join("icl_nuim_augmented/livingroom1_clean_micro");
+    let sets = [
+        ("7-Scenes redkitchen 200-299", seven_scenes::load(&kitchen, 200..300)?),
+        ("ICL-NUIM livingroom1 150-210", icl_nuim::load(&icl, &icl.join("trajectory_open3d_estimated.log"), 150..211)?),
+    ];
+    if network.is_none() {
+        let _ = writeln!(out, "(no fusion model loaded: network rows left out)\n");
+    }
+    for (name, sequence) in &sets {
+        let s = evaluate(sequence, step, flow, network, 11)?;
+        let _ = writeln!(out, "## {name} (every {step}th frame a target; source poses perturbed by 1 deg / 5 cm)\n");
+        let _ = writeln!(out, "| row | images | abs_rel | sq_rel | rmse | rmse_log | a1 | abs_rel (med.) | rmse (med.) | a1 (med.) | dense |");
+        let _ = writeln!(out, "|---|---|---|---|---|---|---|---|---|---|---|");
+        for (i, row) in ROWS.iter().enumerate() {
+            let Some(m) = mean_report(&s.rows[i]) else { continue };
+            let (r, ms) = (&m.raw.mean, &m.median_scaled.mean);
+            let label = if i == 0 { format!("{row}, coverage {:.1}%", 100.0 * crate::bench::median(&s.coverage)) } else { row.to_string() };
+            let dense = if i == 0 { "no" } else if s.dense[i] { "yes" } else { "NO" };
+            let _ = writeln!(
+                out,
+                "| {label} | {} | {:.4} | {:.4} | {:.4} | {:.4} | {:.4} | {:.4} | {:.4} | {:.4} | {dense} |",
+                m.raw.images, r.abs_rel, r.sq_rel, r.rmse, r.rmse_log, r.a1, ms.abs_rel, ms.rmse, ms.a1
+            );
+        }
+        if network.is_some() {
+            let _ = writeln!(out, "\nNetwork + refinement, mean abs_rel by decile of fused confidence (low to high):\n");
+            let cells: Vec<String> = s.deciles.iter().map(|(sum, n)| format!("{:.4}", sum / (*n).max(1) as f64)).collect();
+            let _ = writeln!(out, "| decile | {} |\n|---|{}\n| abs_rel | {} |\n", (1..=10).map(|k| k.to_string()).collect::<Vec<_>>().join(" | "), "---|".repeat(10), cells.join(" | "));
+        }
+        out.push('\n');
+    }
+    Ok(out)
+}

@@ -1,0 +1,328 @@
+//! The fusion network (paper sec. III-C), run with ONNX Runtime: an encoder-decoder that
+//! takes the RGB target and the proposal slots and returns log-depth and its uncertainty.
+//!
+//! The model comes with a sidecar `<model>.json` ([`FusionModelConfig`], written by
+//! `training/train_fusion.py`). Tensor contract, at the network's resolution (the image
+//! reduced by `downsample`, then padded to a multiple of `pad_multiple`):
+//!
+//! - input `rgb`: 1 x 3 x H x W, R/255, G/255, B/255 (padding replicates the edge);
+//! - input `proposals`: 1 x 2N x H x W, per slot k: channel 2k = ln(d_k) - ln(s), channel
+//!   2k+1 = c_k, both 0 where the slot has no depth (and in the padding);
+//! - output `log_depth`: 1 x 1 x H x W, ln(D) - ln(s);
+//! - output `log_scale`: 1 x 1 x H x W, ln(b) of a Laplace distribution of ln(D).
+//!
+//! s is the median depth of the slots' pixels with confidence >= 0.5 (>= 0.05 if there are
+//! none; 1 without any proposal, when the output is depth up to scale), so the network
+//! works in units of the scene's own scale, indoors and outdoors alike. Reduction is a box
+//! average of `downsample` x `downsample` blocks (for a slot: the confidence-weighted mean of
+//! ln d over its pixels with depth, and the block's mean confidence); the outputs are
+//! resized back bilinearly. The fused depth is D = s exp(log_depth) at every pixel, and its
+//! confidence is P(|ln D - ln D_true| < tau) = 1 - exp(-tau / b) under the network's Laplace
+//! distribution: the probability that the depth is within about tau (relative) of the truth.
+
+use std::borrow::Cow;
+use std::path::{Path, PathBuf};
+
+use ort::session::SessionInputValue;
+use ort::value::Tensor;
+use serde::{Deserialize, Serialize};
+
+use super::{Fusion, FusionMode, SLOTS};
+use crate::error::{Error, Result};
+use crate::grid::{Grid, RgbImage, resize_bilinear};
+use crate::onnx_runtime::{SessionPool, open_sessions};
+use crate::proposal::Proposal;
+
+/// The sidecar of a fusion model.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FusionModelConfig {
+    /// Proposal slots the model takes (must be [`SLOTS`]).
+    pub slots: usize,
+    /// The network runs at 1/downsample of the image resolution.
+    pub downsample: usize,
+    /// Network input sizes are padded up to a multiple of this.
+    pub pad_multiple: usize,
+    /// tau of the confidence 1 - exp(-tau / b).
+    pub confidence_tau: f32,
+    pub inputs: FusionInputs,
+    pub outputs: FusionOutputs,
+    /// How the model was made (informative: data, seed, steps, scores).
+    #[serde(default)]
+    pub provenance: serde_json::Value,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FusionInputs {
+    pub rgb: String,
+    pub proposals: String,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FusionOutputs {
+    pub log_depth: String,
+    pub log_scale: String,
+}
+
+/// How many sessions and threads the network gets.
+#[derive(Debug, Clone, Default)]
+pub struct OnnxFusionOptions {
+    /// Sessions (concurrent fusions); 0 means 1.
+    pub sessions: usize,
+    /// Intra-op threads per session; 0 lets ONNX Runtime choose.
+    pub intra_threads: usize,
+    pub onnxruntime_lib: Option<PathBuf>,
+}
+
+/// A loaded fusion network.
+pub struct OnnxFusion {
+    model: PathBuf,
+    config: FusionModelConfig,
+    pool: SessionPool,
+}
+
+impl std::fmt::Debug for OnnxFusion {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("OnnxFusion").field("model", &self.model).field("config", &self.config).finish_non_exhaustive()
+    }
+}
+
+impl OnnxFusion {
+    /// Loads `model` and its sidecar `<model>.json`, checks them against each other and
+    /// opens the sessions.
+    pub fn load(model: &Path, options: &OnnxFusionOptions) -> Result<Self> {
+        let sidecar = model.with_extension("json");
+        let text = std::fs::read_to_string(&sidecar).map_err(|e| match e.kind() {
+            std::io::ErrorKind::NotFound => Error::file(&sidecar, format!("the fusion model {} needs this sidecar config", model.display())),
+            _ => Error::file(&sidecar, e),
+        })?;
+        let config: FusionModelConfig = serde_json::from_str(&text).map_err(|e| Error::file(&sidecar, format!("invalid fusion sidecar: {e}")))?;
+        if config.slots != SLOTS || !(1..=8).contains(&config.downsample) || config.pad_multiple == 0 || !(config.confidence_tau > 0.0) {
+            return Err(Error::file(
+                &sidecar,
+                format!("unsupported fusion model: slots must be {SLOTS}, downsample 1..=8, pad_multiple >= 1, confidence_tau > 0"),
+            ));
+        }
+        let sessions = open_sessions(model, "fusion model", options.sessions, options.intra_threads, options.onnxruntime_lib.as_deref())?;
+        check_model(&sessions[0], &config).map_err(|m| Error::file(model, format!("fusion model does not match its sidecar: {m}")))?;
+        Ok(OnnxFusion { model: model.to_path_buf(), config, pool: SessionPool::new(sessions) })
+    }
+
+    pub fn model_path(&self) -> &Path {
+        &self.model
+    }
+
+    pub fn config(&self) -> &FusionModelConfig {
+        &self.config
+    }
+}
+
+fn check_model(session: &ort::session::Session, config: &FusionModelConfig) -> std::result::Result<(), String> {
+    let inputs: Vec<&str> = session.inputs().iter().map(|i| i.name()).collect();
+    let outputs: Vec<&str> = session.outputs().iter().map(|o| o.name()).collect();
+    for name in [&config.inputs.rgb, &config.inputs.proposals] {
+        if !inputs.contains(&name.as_str()) {
+            return Err(format!("no input `{name}` (the model has {inputs:?})"));
+        }
+    }
+    if inputs.len() != 2 {
+        return Err(format!("expected 2 inputs, the model has {inputs:?}"));
+    }
+    for name in [&config.outputs.log_depth, &config.outputs.log_scale] {
+        if !outputs.contains(&name.as_str()) {
+            return Err(format!("no output `{name}` (the model has {outputs:?})"));
+        }
+    }
+    Ok(())
+}
+
+/// The scale s of the contract: the median depth of confident slot pixels.
+pub fn proposal_scale(slots: &[Proposal]) -> Option<f32> {
+    for threshold in [0.5f32, 0.05] {
+        let mut depths: Vec<f32> = slots
+            .iter()
+            .flat_map(|p| p.depth.data.iter().zip(&p.confidence.data))
+            .filter(|(d, c)| **d > 0.0 && **c >= threshold)
+            .map(|(d, _)| *d)
+            .collect();
+        if !depths.is_empty() {
+            let mid = depths.len() / 2;
+            let (_, m, _) = depths.select_nth_unstable_by(mid, f32::total_cmp);
+            return Some(*m);
+        }
+    }
+    None
+}
+
+/// Network-resolution planes: size before padding and after.
+struct Layout {
+    w: usize,
+    h: usize,
+    /// Reduced size.
+    rw: usize,
+    rh: usize,
+    /// Padded size.
+    pw: usize,
+    ph: usize,
+}
+
+impl Layout {
+    fn new(w: usize, h: usize, config: &FusionModelConfig) -> Self {
+        let (rw, rh) = (w.div_ceil(config.downsample), h.div_ceil(config.downsample));
+        Layout { w, h, rw, rh, pw: rw.next_multiple_of(config.pad_multiple), ph: rh.next_multiple_of(config.pad_multiple) }
+    }
+}
+
+/// Box average of `f` x `f` blocks of a plane (edge blocks hold fewer pixels), with
+/// per-pixel weights; a block without weight gets 0. Returns (value, mean weight).
+fn reduce(values: &[f32], weights: &[f32], l: &Layout, f: usize) -> (Vec<f32>, Vec<f32>) {
+    let mut v = vec![0f32; l.rw * l.rh];
+    let mut wsum = vec![0f32; l.rw * l.rh];
+    let mut count = vec![0f32; l.rw * l.rh];
+    for r in 0..l.h {
+        for c in 0..l.w {
+            let (i, o) = (r * l.w + c, (r / f) * l.rw + c / f);
+            v[o] += weights[i] * values[i];
+            wsum[o] += weights[i];
+            count[o] += 1.0;
+        }
+    }
+    for o in 0..v.len() {
+        v[o] = if wsum[o] > 0.0 { v[o] / wsum[o] } else { 0.0 };
+        wsum[o] /= count[o];
+    }
+    (v, wsum)
+}
+
+/// Pads a reduced plane to the padded size, replicating edges or with zeros.
+fn pad(plane: &[f32], l: &Layout, replicate: bool, out: &mut Vec<f32>) {
+    for y in 0..l.ph {
+        for x in 0..l.pw {
+            let inside = y < l.rh && x < l.rw;
+            out.push(match (inside, replicate) {
+                (true, _) => plane[y * l.rw + x],
+                (false, true) => plane[y.min(l.rh - 1) * l.rw + x.min(l.rw - 1)],
+                (false, false) => 0.0,
+            });
+        }
+    }
+}
+
+impl OnnxFusion {
+    /// The two input tensors (rgb, proposals) and the scale s.
+    fn inputs(&self, target: &RgbImage, slots: &[Proposal], l: &Layout) -> (Vec<f32>, Vec<f32>, f32) {
+        let f = self.config.downsample;
+        let ones = vec![1f32; l.w * l.h];
+        let mut rgb = Vec::with_capacity(3 * l.pw * l.ph);
+        for ch in 0..3 {
+            let plane: Vec<f32> = target.data.iter().map(|p| p[ch] as f32 / 255.0).collect();
+            pad(&reduce(&plane, &ones, l, f).0, l, true, &mut rgb);
+        }
+        let s = proposal_scale(slots).unwrap_or(1.0);
+        let ln_s = s.ln();
+        let mut proposals = Vec::with_capacity(2 * SLOTS * l.pw * l.ph);
+        for k in 0..SLOTS {
+            match slots.get(k) {
+                Some(p) => {
+                    let valid: Vec<f32> = p.depth.data.iter().zip(&p.confidence.data).map(|(&d, &c)| if d > 0.0 { c } else { 0.0 }).collect();
+                    let log: Vec<f32> = p.depth.data.iter().map(|&d| if d > 0.0 { d.ln() - ln_s } else { 0.0 }).collect();
+                    let (ld, conf) = reduce(&log, &valid, l, f);
+                    pad(&ld, l, false, &mut proposals);
+                    pad(&conf, l, false, &mut proposals);
+                }
+                None => proposals.resize(proposals.len() + 2 * l.pw * l.ph, 0.0),
+            }
+        }
+        (rgb, proposals, s)
+    }
+}
+
+impl Fusion for OnnxFusion {
+    fn mode(&self) -> FusionMode {
+        FusionMode::Onnx
+    }
+
+    fn fuse(&self, target: &RgbImage, slots: &[Proposal]) -> Result<Proposal> {
+        let (w, h) = (target.width, target.height);
+        if slots.len() > SLOTS {
+            return Err(Error::invalid("proposals", format!("{} proposals, the fusion network takes at most {SLOTS}", slots.len())));
+        }
+        if w == 0 || h == 0 {
+            return Err(Error::invalid("target", "empty image"));
+        }
+        let l = Layout::new(w, h, &self.config);
+        let (rgb, proposals, s) = self.inputs(target, slots, &l);
+        let model_err = |what: &str, e: &dyn std::fmt::Display| Error::Internal(format!("fusion model {}: {what}: {e}", self.model.display()));
+        let rgb = Tensor::from_array(([1, 3, l.ph, l.pw], rgb)).map_err(|e| model_err("input", &e))?;
+        let props = Tensor::from_array(([1, 2 * SLOTS, l.ph, l.pw], proposals)).map_err(|e| model_err("input", &e))?;
+        let inputs = vec![
+            (Cow::from(self.config.inputs.rgb.as_str()), SessionInputValue::from(rgb)),
+            (Cow::from(self.config.inputs.proposals.as_str()), SessionInputValue::from(props)),
+        ];
+        let (log_depth, log_scale) = {
+            let mut session = self.pool.checkout();
+            let outputs = session.run(inputs).map_err(|e| model_err("run", &e))?;
+            let plane = |name: &str| -> Result<Vec<f32>> {
+                let value = outputs.get(name).ok_or_else(|| Error::Internal(format!("fusion model: no output `{name}`")))?;
+                let (shape, data) = value.try_extract_tensor::<f32>().map_err(|e| model_err("output", &e))?;
+                if shape[..] != [1, 1, l.ph as i64, l.pw as i64] {
+                    return Err(model_err("output", &format!("`{name}` has shape {shape:?}, expected [1, 1, {}, {}]", l.ph, l.pw)));
+                }
+                // Crop the padding.
+                Ok((0..l.rh).flat_map(|y| data[y * l.pw..y * l.pw + l.rw].iter().copied()).collect())
+            };
+            (plane(&self.config.outputs.log_depth)?, plane(&self.config.outputs.log_scale)?)
+        };
+        let log_depth = resize_bilinear(&log_depth, l.rw, l.rh, w, h);
+        let log_scale = resize_bilinear(&log_scale, l.rw, l.rh, w, h);
+        let tau = self.config.confidence_tau;
+        let depth = log_depth.iter().map(|&x| s * x.clamp(-30.0, 30.0).exp()).collect();
+        let confidence = log_scale.iter().map(|&lb| 1.0 - (-tau / lb.clamp(-30.0, 30.0).exp()).exp()).collect();
+        Ok(Proposal { depth: Grid { width: w, height: h, data: depth }, confidence: Grid { width: w, height: h, data: confidence } })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn layout(w: usize, h: usize, downsample: usize) -> Layout {
+        let config = FusionModelConfig {
+            slots: SLOTS,
+            downsample,
+            pad_multiple: 4,
+            confidence_tau: 0.1,
+            inputs: FusionInputs { rgb: "rgb".into(), proposals: "proposals".into() },
+            outputs: FusionOutputs { log_depth: "log_depth".into(), log_scale: "log_scale".into() },
+            provenance: serde_json::Value::Null,
+        };
+        Layout::new(w, h, &config)
+    }
+
+    #[test]
+    fn reduction_is_a_weighted_block_mean() {
+        let l = layout(3, 2, 2);
+        assert_eq!((l.rw, l.rh, l.pw, l.ph), (2, 1, 4, 4));
+        let values = [1.0, 3.0, 10.0, 5.0, 7.0, 20.0];
+        let weights = [1.0, 1.0, 0.0, 0.0, 2.0, 1.0];
+        let (v, w) = reduce(&values, &weights, &l, 2);
+        assert_eq!(v, vec![(1.0 + 3.0 + 14.0) / 4.0, 20.0]);
+        assert_eq!(w, vec![1.0, 0.5]);
+        let mut padded = Vec::new();
+        pad(&v, &l, false, &mut padded);
+        assert_eq!(&padded[..4], &[4.5, 20.0, 0.0, 0.0]);
+        assert!(padded[4..].iter().all(|&x| x == 0.0));
+    }
+
+    #[test]
+    fn scale_is_the_median_of_confident_depth() {
+        let p = Proposal {
+            depth: Grid::from_vec(4, 1, vec![1.0, 2.0, 3.0, 100.0]).unwrap(),
+            confidence: Grid::from_vec(4, 1, vec![0.9, 0.9, 0.9, 0.1]).unwrap(),
+        };
+        assert_eq!(proposal_scale(std::slice::from_ref(&p)), Some(2.0));
+        assert_eq!(proposal_scale(&[]), None);
+    }
+}

@@ -1,0 +1,195 @@
+//! Fusion: slot handling in the pipeline, the ONNX fusion's tensor contract (with a test
+//! model whose output is predictable), model loading errors, and classical fusion against
+//! the best single proposal on a synthetic scene.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use flowdepth::Error;
+use flowdepth::flow::builtin::{BuiltinFlow, Preset};
+use flowdepth::fusion::classical::ClassicalFusion;
+use flowdepth::fusion::onnx::{OnnxFusion, OnnxFusionOptions};
+use flowdepth::fusion::{Fusion, FusionMode, Fusions};
+use flowdepth::grid::{Grid, ScalarMap};
+use flowdepth::pipeline::{ExternalProposal, Frame, Options, Request, estimate};
+use flowdepth::proposal::Proposal;
+use flowdepth::select::ScenePreset;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+fn test_model(name: &str) -> PathBuf {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join(".deps/test-models").join(format!("{name}.onnx"));
+    assert!(p.is_file(), "{} is missing: run scripts/setup (it runs scripts/make_test_fusion_model.py)", p.display());
+    p
+}
+
+/// A five-frame synthetic room and the ground truth of its target, the middle frame
+/// (whose sources at the indoor threshold are frames 0 and 4).
+fn room(seed: u64) -> (Vec<Frame>, ScalarMap) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let (frames, depths) = flowdepth::eval::fusion_data::synthetic_sequence(&mut rng, ScenePreset::Indoor, 320, 240, 5);
+    (frames, depths[2].clone())
+}
+
+fn options(fusion: FusionMode) -> Options {
+    Options { scene: ScenePreset::Indoor, fusion: Some(fusion), ..Options::default() }
+}
+
+fn run(frames: &[Frame], external: BTreeMap<usize, Vec<ExternalProposal>>, fusion: FusionMode) -> flowdepth::Result<Vec<flowdepth::pipeline::TargetResult>> {
+    let opts = options(fusion);
+    let request = Request { frames, targets: Some(&[2]), options: &opts, external: &external };
+    estimate(&request, &BuiltinFlow::new(Preset::Fast), &Fusions::new(None))
+}
+
+#[test]
+fn slots_hold_flow_proposals_by_baseline_then_external_ones() {
+    let (frames, gt) = room(1);
+    let ext_with = ExternalProposal { depth: gt.clone(), confidence: Some(Grid::filled(gt.width, gt.height, 0.8)) };
+    let ext_without = ExternalProposal { depth: gt.clone(), confidence: None };
+    let r = run(&frames, BTreeMap::from([(2, vec![ext_with, ext_without])]), FusionMode::None).unwrap().remove(0);
+    assert_eq!(r.slots.len(), 4);
+    assert_eq!(r.sources.len(), 2);
+    // Slot order: the smaller baseline first (recognised by its valid fraction).
+    let mut by_baseline = r.sources.clone();
+    by_baseline.sort_by(|a, b| a.baseline_m.total_cmp(&b.baseline_m));
+    for (slot, source) in r.slots.iter().zip(&by_baseline) {
+        let valid = slot.depth.data.iter().filter(|&&d| d > 0.0).count() as f64 / slot.depth.len() as f64;
+        assert_eq!(valid, source.valid_fraction);
+    }
+    assert_eq!(r.slots[2].confidence.data[5000], 0.8);
+    // Without a confidence map: the documented default where there is depth.
+    let i = gt.data.iter().position(|&d| d > 0.0).unwrap();
+    assert_eq!(r.slots[3].confidence.data[i], flowdepth::fusion::DEFAULT_EXTERNAL_CONFIDENCE);
+}
+
+#[test]
+fn bad_external_proposals_are_clear_errors() {
+    let (frames, gt) = room(2);
+    let cases: Vec<(ExternalProposal, &str)> = vec![
+        (ExternalProposal { depth: Grid::filled(10, 10, 1.0), confidence: None }, "frames[2].proposals[0].depth: is 10x10 but frame '002' is 320x240"),
+        (ExternalProposal { depth: Grid::filled(320, 240, -1.0), confidence: None }, "frames[2].proposals[0].depth: -1 at row 0, column 0 is not a finite depth >= 0"),
+        (ExternalProposal { depth: Grid::filled(320, 240, f32::NAN), confidence: None }, "is not a finite depth"),
+        (ExternalProposal { depth: gt.clone(), confidence: Some(Grid::filled(320, 240, 1.5)) }, "frames[2].proposals[0].confidence: 1.5 at row 0, column 0 is not a confidence in [0, 1]"),
+        (ExternalProposal { depth: gt.clone(), confidence: Some(Grid::filled(32, 24, 0.5)) }, "frames[2].proposals[0].confidence: is 32x24"),
+    ];
+    for (proposal, expect) in cases {
+        let e = run(&frames, BTreeMap::from([(2, vec![proposal])]), FusionMode::Classical).unwrap_err();
+        assert!(matches!(e, Error::InvalidInput { .. }), "{e:?}");
+        assert!(e.to_string().contains(expect), "expected {expect:?} in {e}");
+    }
+    let three = vec![ExternalProposal { depth: gt.clone(), confidence: None }; 3];
+    let e = run(&frames, BTreeMap::from([(2, three)]), FusionMode::Classical).unwrap_err().to_string();
+    assert!(e.contains("2 flow proposals and 3 external ones exceed the 4 proposal slots"), "{e}");
+}
+
+#[test]
+fn onnx_fusion_follows_the_tensor_contract() {
+    let net = OnnxFusion::load(&test_model("fusion_slot0"), &OnnxFusionOptions::default()).unwrap();
+    // Odd size: reduction with partial edge blocks, padding to a multiple of 8, cropping.
+    let (w, h) = (37, 23);
+    let image = Grid::filled(w, h, [100u8, 150, 200]);
+    // Slot 0: depth 2^(c/8) (so ln d is linear in c), confidence 1; slot 1 irrelevant.
+    let depth: Vec<f32> = (0..w * h).map(|i| 2f32.powf((i % w) as f32 / 8.0)).collect();
+    let slot0 = Proposal { depth: Grid::from_vec(w, h, depth.clone()).unwrap(), confidence: Grid::filled(w, h, 1.0) };
+    let slot1 = Proposal { depth: Grid::filled(w, h, 50.0), confidence: Grid::filled(w, h, 0.3) };
+    let fused = net.fuse(&image, &[slot0.clone(), slot1]).unwrap();
+    // The prediction: the network returns slot 0's reduced ln d - ln s; the Rust side adds
+    // ln s back, so D = exp(bilinear(block mean of ln d)) whatever s is.
+    let (rw, rh) = (w.div_ceil(2), h.div_ceil(2));
+    let mut reduced = vec![0f32; rw * rh];
+    let mut count = vec![0f32; rw * rh];
+    for r in 0..h {
+        for c in 0..w {
+            reduced[(r / 2) * rw + c / 2] += depth[r * w + c].ln();
+            count[(r / 2) * rw + c / 2] += 1.0;
+        }
+    }
+    let reduced: Vec<f32> = reduced.iter().zip(&count).map(|(s, n)| s / n).collect();
+    let expected = flowdepth::grid::resize_bilinear(&reduced, rw, rh, w, h);
+    for i in 0..w * h {
+        let want = expected[i].exp();
+        assert!((fused.depth.data[i] - want).abs() <= 1e-4 * want, "pixel {i}: {} vs {want}", fused.depth.data[i]);
+    }
+    // Confidence 1 - exp(-tau / b) with b = 0.05, tau = 0.1.
+    let c = 1.0 - (-0.1f32 / 0.05).exp();
+    assert!(fused.confidence.data.iter().all(|&x| (x - c).abs() < 1e-5));
+    // No proposal at all: s = 1, log depth 0, so depth 1 everywhere.
+    let rgb_only = net.fuse(&image, &[]).unwrap();
+    assert!(rgb_only.depth.data.iter().all(|&d| (d - 1.0).abs() < 1e-6));
+    // Five slots are too many.
+    let e = net.fuse(&image, &vec![slot0; 5]).unwrap_err().to_string();
+    assert!(e.contains("at most 4"), "{e}");
+}
+
+#[test]
+fn fusion_model_errors_are_clear_at_start_up() {
+    let tmp = tempfile::tempdir().unwrap();
+    let missing = tmp.path().join("fusion.onnx");
+    let e = OnnxFusion::load(&missing, &OnnxFusionOptions::default()).unwrap_err().to_string();
+    assert!(e.contains("fusion.json") && e.contains("needs this sidecar"), "{e}");
+    std::fs::copy(test_model("fusion_slot0").with_extension("json"), tmp.path().join("fusion.json")).unwrap();
+    let e = OnnxFusion::load(&missing, &OnnxFusionOptions::default()).unwrap_err().to_string();
+    assert!(e.contains("fusion.onnx: fusion model not found"), "{e}");
+    std::fs::write(&missing, b"not an onnx model at all").unwrap();
+    let e = OnnxFusion::load(&missing, &OnnxFusionOptions::default()).unwrap_err().to_string();
+    assert!(e.contains("ONNX Runtime cannot open this fusion model"), "{e}");
+    let e = OnnxFusion::load(&test_model("fusion_wrong"), &OnnxFusionOptions::default()).unwrap_err().to_string();
+    assert!(e.contains("fusion model does not match its sidecar: no output `log_depth`"), "{e}");
+    std::fs::copy(test_model("fusion_slot0"), &missing).unwrap();
+    std::fs::write(tmp.path().join("fusion.json"), br#"{"slots": 4, "unknown": 1}"#).unwrap();
+    let e = OnnxFusion::load(&missing, &OnnxFusionOptions::default()).unwrap_err().to_string();
+    assert!(e.contains("invalid fusion sidecar"), "{e}");
+}
+
+/// Mean abs_rel over the pixels where both `pred` and `gt` have depth.
+fn abs_rel(pred: &ScalarMap, gt: &ScalarMap, mask: &[bool]) -> f64 {
+    let (mut sum, mut n) = (0.0, 0);
+    for i in 0..gt.len() {
+        if mask[i] {
+            sum += ((pred.data[i] - gt.data[i]) / gt.data[i]).abs() as f64;
+            n += 1;
+        }
+    }
+    sum / n as f64
+}
+
+/// Over four synthetic rooms (real proposals: built-in flow and refinement), classical
+/// fusion has a lower mean abs_rel than the best single proposal (the one with the most
+/// pixels of confidence >= 0.5, scored on those pixels, where classical fusion is scored
+/// too) and beats it in at least three of the four; it is dense.
+#[test]
+fn classical_fusion_beats_the_best_single_proposal_on_a_synthetic_scene() {
+    let (mut better, mut single_sum, mut fused_sum) = (0, 0.0, 0.0);
+    let scenes = 4;
+    for seed in 0..scenes {
+        let (frames, gt) = room(10 + seed);
+        let r = run(&frames, BTreeMap::new(), FusionMode::None).unwrap().remove(0);
+        let fused = ClassicalFusion::default().fuse(&frames[2].image, &r.slots).unwrap();
+        assert!(fused.depth.data.iter().zip(&gt.data).all(|(d, g)| *g <= 0.0 || *d > 0.0), "classical fusion must be dense");
+        let best = r.slots.iter().max_by_key(|p| p.confidence.data.iter().filter(|&&c| c >= 0.5).count()).unwrap();
+        let mask: Vec<bool> = (0..gt.len()).map(|i| gt.data[i] > 0.0 && best.confidence.data[i] >= 0.5 && best.depth.data[i] > 0.0).collect();
+        let (single, classical) = (abs_rel(&best.depth, &gt, &mask), abs_rel(&fused.depth, &gt, &mask));
+        println!("seed {seed}: best single proposal abs_rel {single:.4}, classical fusion {classical:.4}");
+        better += usize::from(classical < single);
+        single_sum += single;
+        fused_sum += classical;
+    }
+    assert!(fused_sum < single_sum, "mean abs_rel: classical {} vs best single {}", fused_sum / 4.0, single_sum / 4.0);
+    assert!(better >= 3, "classical fusion beat the best single proposal on only {better} of {scenes} scenes");
+}
+
+#[test]
+fn fusions_pick_the_requested_mode() {
+    let net = OnnxFusion::load(&test_model("fusion_slot0"), &OnnxFusionOptions::default()).unwrap();
+    let fusions = Fusions::new(Some(net));
+    assert_eq!(fusions.default_mode(), FusionMode::Onnx);
+    for mode in [FusionMode::None, FusionMode::Classical, FusionMode::Onnx] {
+        assert_eq!(fusions.get(Some(mode)).unwrap().mode(), mode);
+    }
+    let (frames, _) = room(3);
+    let opts = Options { fusion: None, ..options(FusionMode::Onnx) };
+    let external = BTreeMap::new();
+    let r = estimate(&Request { frames: &frames, targets: Some(&[2]), options: &opts, external: &external }, &BuiltinFlow::new(Preset::Fast), &fusions).unwrap();
+    assert_eq!(r[0].fusion, FusionMode::Onnx);
+    assert!(r[0].depth.data.iter().all(|&d| d > 0.0), "the network output is dense");
+}
