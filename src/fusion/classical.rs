@@ -50,8 +50,9 @@ impl Default for ClassicalParams {
 }
 
 /// Fuses `proposals` (all of the target's size) into a dense depth map. The confidence is
-/// the edge-aware local density of proposal confidence, in [0, 1]: 1 where confident
-/// proposals cover the neighbourhood, falling towards 0 deep inside filled regions.
+/// the edge-aware local density of proposal weight (confidence^power), mapped back to
+/// confidence units and capped at 1: c where one proposal of confidence c covers the
+/// neighbourhood, more where several do, falling towards 0 deep inside filled regions.
 pub fn fuse_classical(target: &RgbImage, proposals: &[Proposal], params: &ClassicalParams) -> Proposal {
     let (w, h) = (target.width, target.height);
     let n = w * h;
@@ -79,6 +80,7 @@ pub fn fuse_classical(target: &RgbImage, proposals: &[Proposal], params: &Classi
         transform.filter(&mut sums, sigma as f32);
     }
     let half = params.own_weight_half as f32;
+    let power = params.confidence_power;
     let (depth, conf): (Vec<f32>, Vec<f32>) = own
         .par_iter()
         .zip(&sums)
@@ -86,7 +88,9 @@ pub fn fuse_classical(target: &RgbImage, proposals: &[Proposal], params: &Classi
             let own_log = if o[1] > 0.0 { o[0] / o[1] } else { 0.0 };
             let filled = if f[1] > 1e-12 { f[0] / f[1] } else { own_log };
             let alpha = o[1] / (o[1] + half);
-            ((alpha * own_log + (1.0 - alpha) * filled).exp(), f[1].clamp(0.0, 1.0))
+            // The filtered weight back in confidence units (one proposal of confidence c
+            // everywhere gives c).
+            ((alpha * own_log + (1.0 - alpha) * filled).exp(), f[1].max(0.0).powf(1.0 / power).min(1.0))
         })
         .unzip();
     Proposal { depth: Grid { width: w, height: h, data: depth }, confidence: Grid { width: w, height: h, data: conf } }
