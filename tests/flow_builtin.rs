@@ -149,6 +149,16 @@ fn flow_is_bit_identical_for_one_and_two_threads() {
         assert!(bits(&one) == bits(&two), "{preset}: 1 and 2 threads differ");
         assert!(bits(&two) == bits(&again), "{preset}: a repeated call differs");
     }
+    // With a pose prior too (its candidates on the coarse levels).
+    let k = Intrinsics { fx: 150.0, fy: 150.0, cx: 79.5, cy: 59.5 };
+    let (target, source, _, prior) = rotated_scene(160, 120, k, 12f64.to_radians(), Vector3::new(0.05, 0.0, 0.0), 5.0);
+    for preset in Preset::ALL {
+        let estimator = BuiltinFlow::new(preset);
+        let one = in_pool(1, || estimator.estimate(&target, &source, Some(&prior)).unwrap());
+        let two = in_pool(2, || estimator.estimate(&target, &source, Some(&prior)).unwrap());
+        let bits = |f: &FlowField| f.data.iter().flat_map(|p| [p[0].to_bits(), p[1].to_bits()]).collect::<Vec<_>>();
+        assert!(bits(&one) == bits(&two), "{preset} with a prior: 1 and 2 threads differ");
+    }
 }
 
 #[test]
@@ -236,3 +246,37 @@ fn a_wrong_pose_prior_does_not_force_its_flow() {
     assert!(e < 0.2, "EPE {e:.3} with a wrong prior");
 }
 
+
+/// A flow estimator that drops the pose prior it is given.
+struct WithoutPrior(BuiltinFlow);
+
+impl FlowEstimator for WithoutPrior {
+    fn name(&self) -> &str {
+        "builtin without prior"
+    }
+
+    fn estimate(&self, target: &RgbImage, source: &RgbImage, _prior: Option<&PosePrior>) -> flowdepth::Result<FlowField> {
+        self.0.estimate(target, source, None)
+    }
+}
+
+#[test]
+fn a_correct_prior_does_not_hurt_real_stereo_depth() {
+    // The rectified stereo pairs of shared/data as two-view windows (pure x baseline, the
+    // infinite-depth flow 0 on KITTI and +33 px on Middlebury, whose principal points
+    // differ): the prior's candidates must not pull patches away from the true disparity.
+    let data = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data");
+    if !data.join("middlebury_stereo_2014").exists() || !data.join("kitti_stereo_2015").exists() {
+        println!("skipped: {} is absent", data.display());
+        return;
+    }
+    use flowdepth::bench::depth::{score_stereo, stereo_pairs, stereo_proposal};
+    for (name, pair) in stereo_pairs(&data).unwrap() {
+        let with = score_stereo(name, &pair, &stereo_proposal(&pair, &BuiltinFlow::default()).unwrap());
+        let without = score_stereo(name, &pair, &stereo_proposal(&pair, &WithoutPrior(BuiltinFlow::default())).unwrap());
+        assert!(with.coverage >= 0.7, "{name}: coverage {:.3}", with.coverage);
+        for (w, n) in [(with.abs_rel_metric, without.abs_rel_metric), (with.abs_rel_median_scaled, without.abs_rel_median_scaled)] {
+            assert!(w <= 1.1 * n + 0.005, "{name}: abs_rel {w:.4} with the prior, {n:.4} without ({with:?} / {without:?})");
+        }
+    }
+}

@@ -1,6 +1,18 @@
 //! `flowdepth bench depth`: the flow-to-depth proposals from the built-in flow on real
 //! data in `shared/data` — rectified stereo pairs as two-view windows, pose refinement
-//! on KITTI odometry, and 7-Scenes video pairs (against OpenCV DIS MEDIUM flow).
+//! on KITTI odometry, and 7-Scenes video pairs (against OpenCV DIS MEDIUM flow). The flow
+//! always gets the window's pose prior, as in the pipeline.
+//!
+//! The acceptance criteria printed after the tables (those of the flow issue, meant for
+//! the default `medium` preset):
+//!
+//! 1. stereo, on ground-truth pixels with confidence >= 0.5, which must be >= 70% of
+//!    them: abs_rel <= 0.08 metric on Middlebury 2014 Motorcycle, <= 0.12 median-scaled
+//!    on KITTI 2015 000046;
+//! 2. KITTI odometry refinement from 1 deg / 5 deg perturbed poses: median errors
+//!    <= 0.1 deg rotation and <= 1 deg translation direction over >= 20 pairs;
+//! 3. 7-Scenes: the median over pairs of the per-pair median relative depth error
+//!    <= 0.055 and <= 0.8 x that of OpenCV DIS MEDIUM flow computed in the same run.
 
 use std::fmt::Write as _;
 use std::path::Path;
@@ -143,34 +155,116 @@ pub fn score_video_pairs(sequence: &Sequence, frames: &[Frame], pairs: &[(usize,
         .collect()
 }
 
-/// Runs the whole depth benchmark and returns its printed report.
+/// What `bench depth` prints besides its tables.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct DepthBenchOptions {
+    /// Also a table of the 7-Scenes pairs one by one.
+    pub per_pair: bool,
+}
+
+impl DepthBenchOptions {
+    /// The options from the environment: `FLOWDEPTH_BENCH_PER_PAIR` set to anything but
+    /// `0` or empty turns on `per_pair`.
+    pub fn from_env() -> DepthBenchOptions {
+        let per_pair = std::env::var("FLOWDEPTH_BENCH_PER_PAIR").is_ok_and(|v| !v.is_empty() && v != "0");
+        DepthBenchOptions { per_pair }
+    }
+}
+
+/// One acceptance criterion of the depth benchmark.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DepthCriterion {
+    pub what: &'static str,
+    pub text: String,
+    pub pass: bool,
+}
+
+/// Criterion 1 for one stereo pair: abs_rel (metric or median-scaled) at most `limit` on
+/// a coverage of at least 70%.
+pub fn stereo_criterion(what: &'static str, s: &StereoScore, metric: bool, limit: f64) -> DepthCriterion {
+    let (value, kind) = if metric { (s.abs_rel_metric, "metric") } else { (s.abs_rel_median_scaled, "median-scaled") };
+    DepthCriterion {
+        what,
+        text: format!("abs_rel {kind} {value:.4} <= {limit} on {:.1}% >= 70% of GT pixels", 100.0 * s.coverage),
+        pass: value <= limit && s.coverage >= 0.7,
+    }
+}
+
+/// Criterion 2: median refinement errors at most 0.1 deg / 1 deg over at least 20 pairs.
+pub fn refine_criterion(r: &RefineScore) -> DepthCriterion {
+    let (rot, dir) = refine_medians(r);
+    DepthCriterion {
+        what: "KITTI odometry",
+        text: format!("median {rot:.3} deg rotation <= 0.1, {dir:.3} deg translation dir. <= 1 ({} pairs >= 20)", r.pairs),
+        pass: rot <= 0.1 && dir <= 1.0 && r.pairs >= 20,
+    }
+}
+
+/// Criterion 3: the built-in figure at most 0.055 and at most 0.8 x DIS MEDIUM's.
+pub fn video_criteria(ours: f64, dis: Option<f64>) -> Vec<DepthCriterion> {
+    let mut out = vec![DepthCriterion { what: "7-Scenes", text: format!("median rel. error {ours:.4} <= 0.055"), pass: ours <= 0.055 }];
+    match dis {
+        Some(dis) => out.push(DepthCriterion {
+            what: "7-Scenes",
+            text: format!("median rel. error {ours:.4} <= 0.8 x DIS MEDIUM = {:.4} ({:.3}x)", 0.8 * dis, ours / dis),
+            pass: ours <= 0.8 * dis,
+        }),
+        None => out.push(DepthCriterion { what: "7-Scenes", text: "<= 0.8 x DIS MEDIUM: DIS did not run".into(), pass: false }),
+    }
+    out
+}
+
+fn refine_medians(r: &RefineScore) -> (f64, f64) {
+    (median(&r.errors.iter().map(|e| e.0).collect::<Vec<_>>()), median(&r.errors.iter().map(|e| e.1).collect::<Vec<_>>()))
+}
+
+/// Median over pixels of the end-point distance between two flows of the same size.
+fn median_flow_difference(a: &FlowField, b: &FlowField) -> f64 {
+    if !a.same_size(b) {
+        return f64::NAN;
+    }
+    median(&a.data.iter().zip(&b.data).map(|(p, q)| ((p[0] - q[0]) as f64).hypot((p[1] - q[1]) as f64)).collect::<Vec<_>>())
+}
+
+/// Runs the whole depth benchmark with the options of the environment
+/// ([`DepthBenchOptions::from_env`]) and returns its printed report.
 pub fn run(data_root: &Path, flow: &dyn FlowEstimator, threads: usize) -> Result<String> {
+    run_with(data_root, flow, threads, &DepthBenchOptions::from_env())
+}
+
+/// Runs the whole depth benchmark and returns its printed report: the tables, then one
+/// PASS/FAIL line per acceptance criterion.
+pub fn run_with(data_root: &Path, flow: &dyn FlowEstimator, threads: usize, options: &DepthBenchOptions) -> Result<String> {
     let mut out = String::new();
     if !data_root.join("middlebury_stereo_2014").exists() {
         return Ok(format!("depth benchmark data not found under {}: skipped\n", data_root.display()));
     }
-    let _ = writeln!(out, "## Stereo pairs as two-view windows (built-in flow `{}`, known geometry, no refinement)\n", flow.name());
+    let mut criteria = Vec::new();
+    let _ = writeln!(out, "## Stereo pairs as two-view windows (built-in flow `{}` with the pose prior, known geometry, no refinement)\n", flow.name());
     let _ = writeln!(out, "| pair | GT pixels with conf >= 0.5 | abs_rel metric | abs_rel median-scaled |\n|---|---|---|---|");
-    for (name, pair) in stereo_pairs(data_root)? {
+    for (i, (name, pair)) in stereo_pairs(data_root)?.into_iter().enumerate() {
         let s = score_stereo(name, &pair, &stereo_proposal(&pair, flow)?);
         let _ = writeln!(out, "| {} | {:.1}% | {:.4} | {:.4} |", s.name, 100.0 * s.coverage, s.abs_rel_metric, s.abs_rel_median_scaled);
+        criteria.push(match i {
+            0 => stereo_criterion("Middlebury", &s, true, 0.08),
+            _ => stereo_criterion("KITTI 2015", &s, false, 0.12),
+        });
     }
     let kitti = kitti_odometry::load(&data_root.join("kitti_odometry/KITTI_sequence_1"))?;
     let frames = kitti.frames.iter().map(|f| f.load()).collect::<Result<Vec<_>>>()?;
     let r = refine_from_perturbed(&frames, kitti.scene.min_baseline_m(), 1.0, 5.0, flow, 7)?;
-    let rot: Vec<f64> = r.errors.iter().map(|e| e.0).collect();
-    let dir: Vec<f64> = r.errors.iter().map(|e| e.1).collect();
+    let (rot, dir) = refine_medians(&r);
     let _ = writeln!(
         out,
-        "\n## Pose refinement, KITTI odometry (GT poses perturbed by 1 deg rotation and 5 deg translation direction)\n\n\
-         {} target/source pairs: median error after refinement {:.3} deg rotation, {:.3} deg translation direction \
-         (max {:.3} / {:.3})",
+        "\n## Pose refinement, KITTI odometry (GT poses perturbed by 1 deg rotation and 5 deg translation direction, flow with the perturbed prior)\n\n\
+         | pairs | median rotation error | median translation direction error | max rotation | max translation direction |\n\
+         |---|---|---|---|---|\n\
+         | {} | {rot:.3} deg | {dir:.3} deg | {:.3} deg | {:.3} deg |",
         r.pairs,
-        median(&rot),
-        median(&dir),
-        rot.iter().fold(0.0f64, |a, &b| a.max(b)),
-        dir.iter().fold(0.0f64, |a, &b| a.max(b)),
+        r.errors.iter().fold(0.0f64, |a, e| a.max(e.0)),
+        r.errors.iter().fold(0.0f64, |a, e| a.max(e.1)),
     );
+    criteria.push(refine_criterion(&r));
     let root = data_root.join("seven_scenes/redkitchen");
     let sequence = seven_scenes::load(&root, 200..300)?;
     let frames = sequence.frames.iter().map(|f| f.load()).collect::<Result<Vec<_>>>()?;
@@ -182,11 +276,9 @@ pub fn run(data_root: &Path, flow: &dyn FlowEstimator, threads: usize) -> Result
             flow.estimate(&frames[t].image, &frames[s].image, Some(&prior))
         })
         .collect::<Result<_>>()?;
-    let score = |flows: &[FlowField]| -> Result<(f64, f64)> {
-        let per_pair = score_video_pairs(&sequence, &frames, &pairs, flows)?;
-        Ok((median(&per_pair.iter().map(|p| p.0).collect::<Vec<_>>()), median(&per_pair.iter().map(|p| p.1).collect::<Vec<_>>())))
-    };
-    let (ours_err, ours_cov) = score(&ours)?;
+    let summary = |per_pair: &[(f64, f64)]| (median(&per_pair.iter().map(|p| p.0).collect::<Vec<_>>()), median(&per_pair.iter().map(|p| p.1).collect::<Vec<_>>()));
+    let ours_pairs = score_video_pairs(&sequence, &frames, &pairs, &ours)?;
+    let (ours_err, ours_cov) = summary(&ours_pairs);
     let _ = writeln!(
         out,
         "\n## 7-Scenes redkitchen 200-299 (every 5th frame a target, sources at T = 0.12 m, GT poses)\n\n\
@@ -198,16 +290,79 @@ pub fn run(data_root: &Path, flow: &dyn FlowEstimator, threads: usize) -> Result
     );
     let specs: Vec<(String, &Path, &Path)> =
         pairs.iter().map(|&(t, s)| (format!("{t}_{s}"), sequence.frames[t].image.as_path(), sequence.frames[s].image.as_path())).collect();
-    match super::flow::opencv_dis(&specs, &["medium"], threads, 1, 0) {
+    let dis = match super::flow::opencv_dis(&specs, &["medium"], threads, 1, 0) {
         Ok(runs) => {
             let flows: Vec<FlowField> = runs.into_iter().filter_map(|mut r| r.remove("medium").map(|f| f.0)).collect();
-            let (dis_err, dis_cov) = score(&flows)?;
+            let dis_pairs = score_video_pairs(&sequence, &frames, &pairs, &flows)?;
+            let (dis_err, dis_cov) = summary(&dis_pairs);
             let _ = writeln!(out, "| OpenCV DIS MEDIUM (no prior) | {} | {dis_err:.4} | {:.1}% |", pairs.len(), 100.0 * dis_cov);
             let _ = writeln!(out, "\nratio built-in / DIS MEDIUM: {:.3}", ours_err / dis_err);
+            Some((dis_err, dis_pairs, flows))
         }
         Err(e) => {
             let _ = writeln!(out, "\nOpenCV DIS MEDIUM could not run: {e}");
+            None
+        }
+    };
+    if options.per_pair {
+        let _ = writeln!(
+            out,
+            "\n### 7-Scenes pairs (frame numbers in the sequence)\n\n\
+             | target | source | rotation | baseline | built-in median rel. error | DIS MEDIUM | built-in / DIS | median \\|built-in - DIS\\| flow |\n\
+             |---|---|---|---|---|---|---|---|"
+        );
+        for (i, &(t, s)) in pairs.iter().enumerate() {
+            let t_ts = relative_pose(&frames[t].c2w, &frames[s].c2w);
+            let (name_t, name_s) = (&frames[t].name, &frames[s].name);
+            let rot = rotation_error_deg(&t_ts, &crate::camera::Pose::identity());
+            let base = t_ts.translation.vector.norm();
+            let o = ours_pairs[i].0;
+            let (d, diff) = match &dis {
+                Some((_, dp, flows)) => (format!("{:.4}", dp[i].0), format!("{:.2} px", median_flow_difference(&ours[i], &flows[i]))),
+                None => ("-".into(), "-".into()),
+            };
+            let ratio = dis.as_ref().map_or("-".into(), |(_, dp, _)| format!("{:.3}", o / dp[i].0));
+            let _ = writeln!(out, "| {name_t} | {name_s} | {rot:.1} deg | {base:.3} m | {o:.4} | {d} | {ratio} | {diff} |");
         }
     }
+    criteria.extend(video_criteria(ours_err, dis.as_ref().map(|d| d.0)));
+    let _ = writeln!(out, "\nacceptance (the flow issue's criteria, set for the default `medium` preset):");
+    for c in &criteria {
+        let _ = writeln!(out, "  {:<15} {:<82} {}", c.what, c.text, if c.pass { "PASS" } else { "FAIL" });
+    }
+    let failed = criteria.iter().filter(|c| !c.pass).count();
+    let _ = writeln!(out, "{} passed, {} failed", criteria.len() - failed, failed);
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn criteria_check_their_thresholds() {
+        let stereo = |coverage, metric, scaled| StereoScore { name: "p", coverage, abs_rel_metric: metric, abs_rel_median_scaled: scaled };
+        assert!(stereo_criterion("m", &stereo(0.9, 0.08, 0.5), true, 0.08).pass);
+        assert!(!stereo_criterion("m", &stereo(0.9, 0.081, 0.0), true, 0.08).pass);
+        assert!(!stereo_criterion("m", &stereo(0.69, 0.01, 0.01), true, 0.08).pass, "coverage below 70%");
+        assert!(stereo_criterion("k", &stereo(0.9, 0.5, 0.12), false, 0.12).pass);
+        let refine = |n: usize, rot: f64, dir: f64| RefineScore { pairs: n, errors: vec![(rot, dir); n] };
+        assert!(refine_criterion(&refine(20, 0.1, 1.0)).pass);
+        assert!(!refine_criterion(&refine(19, 0.05, 0.5)).pass, "too few pairs");
+        assert!(!refine_criterion(&refine(30, 0.11, 0.5)).pass);
+        assert!(!refine_criterion(&refine(30, 0.05, 1.1)).pass);
+        let pass = |ours, dis| video_criteria(ours, dis).iter().map(|c| c.pass).collect::<Vec<_>>();
+        assert_eq!(pass(0.05, Some(0.0625)), [true, true]);
+        assert_eq!(pass(0.05, Some(0.06)), [true, false]);
+        assert_eq!(pass(0.06, Some(0.1)), [false, true]);
+        assert_eq!(pass(0.05, None), [true, false]);
+    }
+
+    #[test]
+    fn missing_data_is_reported_as_skipped() {
+        let dir = tempfile::tempdir().unwrap();
+        let flow = crate::flow::builtin::BuiltinFlow::default();
+        let report = run_with(dir.path(), &flow, 1, &DepthBenchOptions { per_pair: true }).unwrap();
+        assert!(report.contains("skipped"), "{report}");
+    }
 }

@@ -174,8 +174,11 @@ fn python() -> PathBuf {
     if venv.exists() { venv } else { "python3".into() }
 }
 
+/// Per OpenCV DIS preset name: the flow and the times (ms) of the timed runs.
+pub type DisRuns = BTreeMap<String, (FlowField, Vec<f64>)>;
+
 /// Runs OpenCV DIS on `pair`: per preset, its flow and the times (ms) of `repetitions` runs.
-fn run_opencv(pair: &Pair, threads: usize, repetitions: usize) -> Result<BTreeMap<String, (FlowField, Vec<f64>)>, String> {
+fn run_opencv(pair: &Pair, threads: usize, repetitions: usize) -> Result<DisRuns, String> {
     let mut all = opencv_dis(&[(pair.name.to_string(), &pair.target_path, &pair.source_path)], &DIS_PRESETS, threads, repetitions, WARMUP)?;
     Ok(all.remove(0))
 }
@@ -189,7 +192,7 @@ pub fn opencv_dis(
     threads: usize,
     repetitions: usize,
     warmup: usize,
-) -> Result<Vec<BTreeMap<String, (FlowField, Vec<f64>)>>, String> {
+) -> Result<Vec<DisRuns>, String> {
     let dir = std::env::temp_dir().join(format!(
         "flowdepth-bench-{}-{}",
         std::process::id(),

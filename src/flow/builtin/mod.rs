@@ -16,11 +16,16 @@
 //! flow to find occlusions and fill them from their consistent neighbours
 //! (`occlusion`).
 //!
-//! With a [`PosePrior`] the search also starts from the rotation-compensated
-//! (infinite-depth) flow on every level and searches along the epipolar line on the
-//! coarsest levels (`prior`), which recovers the large flows of strong camera rotation
-//! and long baselines; the returned flow is still refined freely in 2-D, so off-epipolar
-//! motion (moving objects, a wrong pose) stays visible.
+//! With a [`PosePrior`] the patch search on the [`Params::epipolar_levels`] coarsest
+//! levels also starts from the rotation-compensated (infinite-depth) flow and from points
+//! along the epipolar line (`prior`), which recovers the large flows of strong camera
+//! rotation and long baselines. Finer levels refine the coarser flow as without a prior:
+//! there a jump to a prior candidate is more often a false match in weak or repetitive
+//! texture than a correction (with the infinite-depth candidate on every level, patches
+//! of distant, small-disparity structure snapped to infinite depth: stereo abs_rel 0.16
+//! instead of 0.09 on KITTI, 0.10 instead of 0.04 on Middlebury). Candidates that land
+//! outside the source image are not tried. The returned flow is refined freely in 2-D,
+//! so off-epipolar motion (moving objects, a wrong pose) stays visible.
 //!
 //! Parallel over rows and stripes of patch rows with rayon, cut by image size only: the
 //! flow is bit-identical whatever the number of threads. The hot loops are vectorised
@@ -143,7 +148,9 @@ pub struct Params {
     pub propagation: bool,
     /// Variational refinement on every level.
     pub refine: RefineParams,
-    /// With a pose prior: how many of the coarsest levels search the epipolar line.
+    /// With a pose prior: how many of the coarsest levels also try the prior's
+    /// infinite-depth flow and points along the epipolar line as starting points (0: the
+    /// prior is ignored).
     pub epipolar_levels: usize,
     /// Also estimate the backward flow, and re-estimate the pixels where the two disagree
     /// (occlusions) from their consistent neighbours (about 2x the time).
@@ -263,10 +270,9 @@ impl BuiltinFlow {
         for (l, level) in levels.iter().enumerate().rev().map(|(i, level)| (finest + i, level)) {
             let (lw, lh) = (level.target.w, level.target.h);
             let grid = PatchGrid::new(lw, lh, p.patch_stride);
-            let level_prior = prior.map(|pr| {
-                let search_len = if coarsest - l < p.epipolar_levels { 0.5 * lw.max(lh) as f64 } else { 0.0 };
-                LevelPrior::new(pr, l, search_len)
-            });
+            let level_prior = prior
+                .filter(|_| coarsest - l < p.epipolar_levels)
+                .map(|pr| LevelPrior::new(pr, l, lw, lh, 0.5 * lw.max(lh) as f64));
             let coarse = flow.take();
             let candidates = |x: f32, y: f32, out: &mut Vec<[f32; 2]>| {
                 out.push(match &coarse {

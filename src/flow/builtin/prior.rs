@@ -19,6 +19,8 @@ pub(super) struct LevelPrior {
     /// Longest epipolar search in pixels of the level; 0 gives the infinite-depth
     /// candidate only.
     search_len: f64,
+    /// The level's last column and row: candidates must land inside the source image.
+    max: [f64; 2],
 }
 
 /// Intrinsics of pyramid level `level`: its pixel x covers full-resolution pixels
@@ -30,27 +32,34 @@ fn at_level(k: &Intrinsics, level: usize) -> Intrinsics {
 }
 
 impl LevelPrior {
-    pub fn new(prior: &PosePrior, level: usize, search_len: f64) -> LevelPrior {
+    /// The prior on pyramid level `level`, `w` x `h` pixels.
+    pub fn new(prior: &PosePrior, level: usize, w: usize, h: usize, search_len: f64) -> LevelPrior {
         let (kt, ks) = (at_level(&prior.k_target, level), at_level(&prior.k_source, level));
         let r = prior.t_ts.rotation.matrix();
-        let h = ks.matrix() * r * kt.inverse_matrix();
+        let hm = ks.matrix() * r * kt.inverse_matrix();
         let e = ks.matrix() * prior.t_ts.translation.vector;
-        LevelPrior { h, e, search_len }
+        let max = [w.saturating_sub(1) as f64, h.saturating_sub(1) as f64];
+        LevelPrior { h: hm, e, search_len, max }
     }
 
     /// Pushes the flows of target pixel (x, y) at infinite depth and, when searching, at
     /// inverse depths spaced about one pixel apart along the epipolar line, up to
-    /// `search_len` pixels from the first.
+    /// `search_len` pixels from the first; only those that land inside the source image
+    /// (a flow into the replicated border matches weakly textured patches deceptively
+    /// well, and is never a correspondence).
     pub fn candidates(&self, x: f32, y: f32, out: &mut Vec<[f32; 2]>) {
         let p = Vector3::new(x as f64, y as f64, 1.0);
         let q0 = self.h * p;
         if q0.z <= 1e-9 {
             return;
         }
-        let at = |q: Vector3<f64>| [(q.x / q.z - p.x) as f32, (q.y / q.z - p.y) as f32];
-        let inf = at(q0);
-        out.push(inf);
         let (x0, y0) = (q0.x / q0.z, q0.y / q0.z);
+        let mut push = |sx: f64, sy: f64| {
+            if sx >= 0.0 && sy >= 0.0 && sx <= self.max[0] && sy <= self.max[1] {
+                out.push([(sx - p.x) as f32, (sy - p.y) as f32]);
+            }
+        };
+        push(x0, y0);
         let mut rho = 0.0;
         // One candidate per pixel of search, plus slack for the uneven spacing.
         for _ in 0..(2.0 * self.search_len) as usize {
@@ -65,10 +74,14 @@ impl LevelPrior {
             }
             rho += 1.0 / g;
             let q = q0 + rho * self.e;
-            if q.z <= 1e-9 || (q.x / q.z - x0).hypot(q.y / q.z - y0) > self.search_len {
+            if q.z <= 1e-9 {
                 break;
             }
-            out.push(at(q));
+            let (sx, sy) = (q.x / q.z, q.y / q.z);
+            if (sx - x0).hypot(sy - y0) > self.search_len {
+                break;
+            }
+            push(sx, sy);
         }
     }
 }
