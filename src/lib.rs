@@ -5,6 +5,7 @@
 //! The core knows nothing of transports: front ends (CLI, REST, gRPC) build a
 //! [`pipeline`] request and map [`error::Error`] to their own codes.
 
+pub mod api;
 pub mod bench;
 pub mod camera;
 pub mod error;

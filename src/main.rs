@@ -3,16 +3,16 @@
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use clap::{Args, Parser, Subcommand, ValueEnum};
+use clap::{Parser, Subcommand};
+use flowdepth::api::ServeArgs;
+use flowdepth::api::config::{FlowArgs, FusionArgs};
 use flowdepth::error::Error;
 use flowdepth::flow::{FlowEstimator, FlowProvider};
 use flowdepth::io::image::{read_image, write_png_rgb};
 use flowdepth::io::viz::flow_to_rgb;
 use flowdepth::io::write_flow;
 use flowdepth::flow::builtin::{BuiltinFlow, Preset};
-use flowdepth::flow::onnx::{OnnxFlow, OnnxFlowOptions};
 use flowdepth::flow::supplied::FlowDir;
-use flowdepth::fusion::onnx::{OnnxFusion, OnnxFusionOptions};
 use flowdepth::fusion::{FusionMode, Fusions};
 use flowdepth::outputs::OutputOptions;
 use flowdepth::eval::datasets;
@@ -83,76 +83,16 @@ enum Command {
         #[command(flatten)]
         flow: FlowArgs,
     },
+    /// Serve the REST and gRPC API (see README "Service").
+    Serve(ServeArgs),
+    /// Evaluate on a dataset (metrics, per-frame rows, report; `eval merge` combines shards):
+    /// see README "Batch evaluation".
+    Eval(flowdepth::eval::cli::EvalCli),
     /// Benchmarks that print a table.
     Bench {
         #[command(subcommand)]
         which: BenchCommand,
     },
-}
-
-/// Which optical flow runs, and how.
-#[derive(Args)]
-struct FlowArgs {
-    /// Flow backend: `builtin` (pure-Rust DIS) or `onnx` (the model of --flow-model).
-    #[arg(long = "flow", env = "FLOWDEPTH_FLOW", default_value = "builtin")]
-    backend: FlowBackend,
-    /// Preset of the built-in flow: fast, medium or accurate.
-    #[arg(long, env = "FLOWDEPTH_FLOW_PRESET", default_value = "medium")]
-    flow_preset: Preset,
-    /// ONNX flow model (with its sidecar `<model>.json`) for `--flow onnx`.
-    #[arg(long, env = "FLOWDEPTH_FLOW_MODEL")]
-    flow_model: Option<PathBuf>,
-    /// The ONNX Runtime library (default: found under .deps/onnxruntime, see README).
-    #[arg(long, env = "FLOWDEPTH_ONNXRUNTIME_LIB")]
-    onnxruntime_lib: Option<PathBuf>,
-}
-
-/// Which fusion runs.
-#[derive(Args)]
-struct FusionArgs {
-    /// `none` (the most confident proposal per pixel), `classical` or `onnx` (the network);
-    /// default: `onnx` when the fusion model loads, else `classical`.
-    #[arg(long, env = "FLOWDEPTH_FUSION", value_parser = parse_enum::<FusionMode>)]
-    fusion: Option<FusionMode>,
-    /// The fusion network (with its sidecar `<model>.json`).
-    #[arg(long, env = "FLOWDEPTH_FUSION_MODEL", default_value = "models/fusion.onnx")]
-    fusion_model: PathBuf,
-}
-
-impl FusionArgs {
-    /// The fusions, with the network loaded unless `none` or `classical` was asked for.
-    /// A missing default model falls back to classical fusion with a warning; a model that
-    /// exists but does not load is an error.
-    fn fusions(&self, threads: usize, onnxruntime_lib: Option<&Path>) -> flowdepth::Result<Fusions> {
-        if matches!(self.fusion, Some(FusionMode::None | FusionMode::Classical)) {
-            return Ok(Fusions::new(None));
-        }
-        if !self.fusion_model.is_file() && self.fusion.is_none() {
-            eprintln!("flowdepth: warning: no fusion model at {}: using classical fusion", self.fusion_model.display());
-            return Ok(Fusions::new(None));
-        }
-        let options = OnnxFusionOptions { sessions: 1, intra_threads: threads, onnxruntime_lib: onnxruntime_lib.map(Path::to_path_buf) };
-        Ok(Fusions::new(Some(OnnxFusion::load(&self.fusion_model, &options)?)))
-    }
-}
-
-#[derive(Clone, Copy, ValueEnum)]
-enum FlowBackend {
-    Builtin,
-    Onnx,
-}
-
-impl FlowArgs {
-    fn estimator(&self, threads: usize) -> flowdepth::Result<Box<dyn FlowEstimator>> {
-        Ok(match self.backend {
-            FlowBackend::Builtin => Box::new(BuiltinFlow::new(self.flow_preset)),
-            FlowBackend::Onnx => {
-                let model = self.flow_model.as_ref().ok_or_else(|| Error::invalid("--flow-model", "--flow onnx needs a model file"))?;
-                let options = OnnxFlowOptions { intra_threads: threads, onnxruntime_lib: self.onnxruntime_lib.clone(), ..OnnxFlowOptions::default() };
-                Box::new(OnnxFlow::load(model, &options)?)
-            }
-        })
-    }
 }
 
 #[derive(Subcommand)]
@@ -193,6 +133,9 @@ enum BenchCommand {
         #[command(flatten)]
         fusion: FusionArgs,
     },
+    /// Drive a running (or started) `flowdepth serve` over REST and gRPC with concurrent
+    /// clients for a fixed time: throughput, latency percentiles, errors, peak RSS.
+    Load(bench::load::LoadArgs),
     /// End-to-end latency of one target with 2 sources at 376x1241 and 640x480.
     Pipeline {
         #[arg(long, default_value_t = 15)]
@@ -200,11 +143,6 @@ enum BenchCommand {
         #[command(flatten)]
         fusion: FusionArgs,
     },
-}
-
-/// Parses a core enum by its serde name (`none`, `outdoor`, ...).
-fn parse_enum<T: serde::de::DeserializeOwned>(s: &str) -> Result<T, String> {
-    serde_json::from_value(serde_json::Value::String(s.into())).map_err(|e| e.to_string())
 }
 
 fn main() -> ExitCode {
@@ -230,6 +168,9 @@ fn main() -> ExitCode {
         Command::ExportFusionData { out, sources, pose_noise, seed, flow } => {
             flow.estimator(threads).and_then(|e| export_fusion_data(&out, &sources, pose_noise, seed, &e))
         }
+        Command::Serve(args) => flowdepth::api::serve(args, threads),
+        Command::Eval(cli) => flowdepth::eval::cli::main(&cli, threads),
+        Command::Bench { which: BenchCommand::Load(args) } => bench::load::run(&args),
         Command::Bench { which: BenchCommand::Geometry { runs } } => {
             bench::geometry::run(threads, runs).map(|report| print!("{report}"))
         }

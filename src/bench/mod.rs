@@ -5,6 +5,7 @@ pub mod flow;
 pub mod depth;
 pub mod fusion;
 pub mod geometry;
+pub mod load;
 pub mod pipeline;
 
 /// Median of a non-empty list of timings (mean of the two middle values for an even count).

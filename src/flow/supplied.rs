@@ -1,7 +1,10 @@
-//! The `supplied` backend: flows the client computed itself, read from files named
-//! `<target>_<source>.<ext>` in a folder, `ext` one of `flo`, `npy` (float32, H x W x 2)
-//! or `png` (KITTI 16-bit flow).
+//! The `supplied` backend: flows the client computed itself, one per (target, source)
+//! pair, either read from files named `<target>_<source>.<ext>` in a folder ([`FlowDir`];
+//! `ext` one of `flo`, `npy` (float32, H x W x 2) or `png` (KITTI 16-bit)), or sent with
+//! a request and held in memory ([`SuppliedFlows`], the REST and gRPC front ends), with
+//! the pairs the client left out computed by a fallback provider.
 
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use super::{FlowProvider, PosePrior};
@@ -16,6 +19,11 @@ pub struct FlowDir {
     pub dir: PathBuf,
 }
 
+/// "no flow for A -> B": what a supplied-flow provider without a fallback says.
+fn missing(frames: &[Frame], target: usize, source: usize, expected: &str) -> String {
+    format!("no flow for {} -> {}: expected {expected}", frames[target].name, frames[source].name)
+}
+
 impl FlowProvider for FlowDir {
     fn flow(&self, frames: &[Frame], target: usize, source: usize, _prior: &PosePrior) -> Result<FlowField> {
         let stem = format!("{}_{}", frames[target].name, frames[source].name);
@@ -24,11 +32,25 @@ impl FlowProvider for FlowDir {
             Some(path) => read_flow(path),
             None => Err(Error::file(
                 self.dir.join(&stem),
-                format!(
-                    "no flow for {} -> {}: expected {stem}.flo, {stem}.npy or {stem}.png in this folder",
-                    frames[target].name, frames[source].name
-                ),
+                missing(frames, target, source, &format!("{stem}.flo, {stem}.npy or {stem}.png in this folder")),
             )),
+        }
+    }
+}
+
+/// Client-supplied flows in memory, by (target, source) frame index; pairs without one
+/// go to `fallback` (the server's estimator), or are an error naming the pair without it.
+pub struct SuppliedFlows<'a> {
+    pub flows: BTreeMap<(usize, usize), FlowField>,
+    pub fallback: Option<&'a dyn FlowProvider>,
+}
+
+impl FlowProvider for SuppliedFlows<'_> {
+    fn flow(&self, frames: &[Frame], target: usize, source: usize, prior: &PosePrior) -> Result<FlowField> {
+        match (self.flows.get(&(target, source)), self.fallback) {
+            (Some(flow), _) => Ok(flow.clone()),
+            (None, Some(fallback)) => fallback.flow(frames, target, source, prior),
+            (None, None) => Err(Error::invalid("flows", missing(frames, target, source, &format!("a supplied flow with target {target} and source {source}")))),
         }
     }
 }

@@ -4,11 +4,22 @@
 //!
 //! | reader | layout | depth ground truth |
 //! | --- | --- | --- |
-//! | [`seven_scenes`] | `frame-NNNNNN.{color.jpg,depth.png,pose.txt}` | 16-bit PNG, mm, depth camera (f = 585) registered to colour (f = 525) |
+//! | [`seven_scenes`] | `frame-NNNNNN.{color.jpg,depth.png,pose.txt}` | 16-bit PNG, mm (0 and 65535 = none), depth camera (f = 585) registered to colour (f = 525) |
 //! | [`icl_nuim`] | `image/NNNNN.jpg`, `depth/NNNNN.png`, Redwood `.log` trajectory | 16-bit PNG, mm |
 //! | [`kitti_odometry`] | `image_l/NNNNNN.png`, `calib.txt` (P0, P1), `poses.txt` | none |
 //! | [`middlebury_stereo`] | `im0.png`, `im1.png`, `disp0GT.pfm`, `calib.txt` | from disparity |
 //! | [`kitti_stereo`] | `image_2/`, `image_3/`, `disp_occ_0/` | from disparity (outside f, B) |
+//! | [`kitti_raw`] | `<date>/calib_*.txt`, `<drive>/image_02/data/`, `oxts/data/` | `proj_depth/groundtruth` 16-bit PNG (/256) or projected velodyne scans |
+//! | [`tum`] | `rgb.txt`, `depth.txt`, `groundtruth.txt` (timestamps associated within 20 ms) | 16-bit PNG, /5000 |
+//! | [`scannet`] | `color/N.jpg`, `depth/N.png`, `pose/N.txt`, `intrinsic/` | 16-bit PNG, mm, registered to the colour camera |
+//! | [`deepvideomvs`] | `images/NNNNNN.png`, `depth/NNNNNN.png`, `poses.txt`, `K.txt` | 16-bit PNG, mm |
+//!
+//! Every reader gives poses camera-to-world, metres, OpenCV axes (see DESIGN.md sec. 1).
+
+pub mod deepvideomvs;
+pub mod kitti_raw;
+pub mod scannet;
+pub mod tum;
 
 use std::path::{Path, PathBuf};
 
@@ -29,6 +40,11 @@ pub struct SequenceFrame {
     pub intrinsics: Intrinsics,
     pub c2w: Pose,
     pub depth: Option<DepthFile>,
+    /// Resize the image to this (width, height) on load (the intrinsics are already those of
+    /// the resized image): ScanNet's 1296x968 colour is evaluated at its depth's 640x480.
+    pub resize_to: Option<(usize, usize)>,
+    /// Capture time in seconds where the dataset records one (KITTI raw, TUM).
+    pub timestamp: Option<f64>,
 }
 
 /// A 16-bit depth PNG, possibly from a depth camera with other intrinsics than the
@@ -39,6 +55,17 @@ pub struct DepthFile {
     /// Stored value per metre (1000 for millimetres).
     pub scale: f32,
     pub depth_intrinsics: Option<Intrinsics>,
+    /// When set, `path` is a KITTI velodyne scan (`.bin`: float32 x, y, z, reflectance per
+    /// point) and this 3x4 matrix projects its points (homogeneous, velodyne frame) to the
+    /// image: depth = the third coordinate (see [`kitti_raw::project_velodyne`]).
+    pub velodyne: Option<[[f64; 4]; 3]>,
+}
+
+impl DepthFile {
+    /// A 16-bit PNG in the colour camera's geometry, `scale` values per metre.
+    pub fn png(path: PathBuf, scale: f32) -> Self {
+        DepthFile { path, scale, depth_intrinsics: None, velodyne: None }
+    }
 }
 
 /// A sequence of frames with the evaluation settings of its dataset.
@@ -53,18 +80,47 @@ pub struct Sequence {
 impl SequenceFrame {
     /// The frame with its decoded image.
     pub fn load(&self) -> Result<Frame> {
-        Ok(Frame { name: self.name.clone(), image: read_image(&self.image)?, intrinsics: self.intrinsics, c2w: self.c2w })
+        let mut image = read_image(&self.image)?;
+        if let Some((w, h)) = self.resize_to.filter(|&(w, h)| (w, h) != (image.width, image.height)) {
+            image = resize_rgb(&image, w, h);
+        }
+        Ok(Frame { name: self.name.clone(), image, intrinsics: self.intrinsics, c2w: self.c2w })
+    }
+
+    /// The frame's number where its name is one (`000200`, `0000000005`), else `None`.
+    pub fn number(&self) -> Option<usize> {
+        self.name.parse().ok()
     }
 
     /// Ground-truth depth at the colour image's `width` x `height`, or `None`.
     pub fn ground_truth(&self, width: usize, height: usize) -> Result<Option<ScalarMap>> {
         let Some(d) = &self.depth else { return Ok(None) };
-        let depth = read_depth_png(&d.path, d.scale)?;
+        if let Some(p) = &d.velodyne {
+            return Ok(Some(kitti_raw::project_velodyne(&kitti_raw::read_velodyne(&d.path)?, p, width, height)));
+        }
+        let mut depth = read_depth_png(&d.path, d.scale)?;
+        // 65535, the 16-bit maximum, marks invalid depth in 7-Scenes (and is no real depth
+        // in any of these datasets: 65.5 m in mm, 256 m for KITTI, 13.1 m for TUM).
+        let saturated = (65534.5 / f64::from(d.scale)) as f32;
+        depth.data.iter_mut().filter(|z| **z >= saturated).for_each(|z| *z = 0.0);
         Ok(Some(match &d.depth_intrinsics {
             Some(from) => register_depth(&depth, from, &self.intrinsics, width, height),
             None => depth,
         }))
     }
+}
+
+/// Bilinear resize of an RGB image (half-pixel centres), for datasets evaluated at another
+/// size than their images are stored at.
+pub fn resize_rgb(image: &crate::grid::RgbImage, width: usize, height: usize) -> crate::grid::RgbImage {
+    let planes: Vec<Vec<f32>> = (0..3)
+        .map(|c| {
+            let plane: Vec<f32> = image.data.iter().map(|p| f32::from(p[c])).collect();
+            crate::grid::resize_bilinear(&plane, image.width, image.height, width, height)
+        })
+        .collect();
+    let data = (0..width * height).map(|i| std::array::from_fn(|c| planes[c][i].round().clamp(0.0, 255.0) as u8)).collect();
+    Grid { width, height, data }
 }
 
 /// Reprojects a depth map from a camera with intrinsics `from` into one with intrinsics
@@ -92,7 +148,7 @@ pub fn register_depth(depth: &ScalarMap, from: &Intrinsics, to: &Intrinsics, wid
 }
 
 /// Whitespace-separated numbers of a text file.
-fn numbers(path: &Path) -> Result<Vec<f64>> {
+pub(crate) fn numbers(path: &Path) -> Result<Vec<f64>> {
     let text = std::fs::read_to_string(path).map_err(|e| match e.kind() {
         std::io::ErrorKind::NotFound => Error::file(path, "file not found"),
         _ => Error::file(path, e),
@@ -103,7 +159,7 @@ fn numbers(path: &Path) -> Result<Vec<f64>> {
 }
 
 /// A 4x4 pose from 12 (top 3x4) or 16 numbers.
-fn pose_from_numbers(v: &[f64], path: &Path, what: &str) -> Result<Pose> {
+pub(crate) fn pose_from_numbers(v: &[f64], path: &Path, what: &str) -> Result<Pose> {
     let mut rows = [[0.0, 0.0, 0.0, 1.0]; 4];
     for (r, row) in rows.iter_mut().enumerate().take(v.len() / 4) {
         row.copy_from_slice(&v[r * 4..r * 4 + 4]);
@@ -138,12 +194,44 @@ pub mod seven_scenes {
                     image,
                     intrinsics: COLOR,
                     c2w,
-                    depth: Some(DepthFile { path: with("depth.png"), scale: 1000.0, depth_intrinsics: Some(depth_k) }),
+                    depth: Some(DepthFile { depth_intrinsics: Some(depth_k), ..DepthFile::png(with("depth.png"), 1000.0) }),
+                    resize_to: None,
+                    timestamp: None,
                 })
             })
             .collect::<Result<_>>()?;
         Ok(Sequence { frames, scene: ScenePreset::Indoor, max_depth_m: 10.0 })
     }
+
+    /// Every frame of the folder: the numbers of its `frame-NNNNNN.pose.txt` files, which
+    /// must be consecutive.
+    pub fn load_all(root: &Path) -> Result<Sequence> {
+        let numbers = numbered_files(root, "frame-", ".pose.txt")?;
+        let (Some(&first), Some(&last)) = (numbers.first(), numbers.last()) else {
+            return Err(Error::file(root, "no frame-NNNNNN.pose.txt files: not a 7-Scenes sequence folder"));
+        };
+        if last - first + 1 != numbers.len() {
+            return Err(Error::file(root, format!("frames {first}..{last} are not consecutive ({} pose files)", numbers.len())));
+        }
+        load(root, first..last + 1)
+    }
+}
+
+/// The numbers N of the files `<prefix>N<suffix>` in `dir`, sorted.
+pub(crate) fn numbered_files(dir: &Path, prefix: &str, suffix: &str) -> Result<Vec<usize>> {
+    let entries = std::fs::read_dir(dir).map_err(|e| match e.kind() {
+        std::io::ErrorKind::NotFound => Error::file(dir, "folder not found"),
+        _ => Error::file(dir, e),
+    })?;
+    let mut numbers: Vec<usize> = entries
+        .filter_map(|e| e.ok())
+        .filter_map(|e| {
+            let name = e.file_name().into_string().ok()?;
+            name.strip_prefix(prefix)?.strip_suffix(suffix)?.parse().ok()
+        })
+        .collect();
+    numbers.sort_unstable();
+    Ok(numbers)
 }
 
 /// Augmented ICL-NUIM / Redwood layout: `image/NNNNN.jpg`, `depth/NNNNN.png` (mm) and a
@@ -161,14 +249,57 @@ pub mod icl_nuim {
                 let c2w = *poses.get(i).ok_or_else(|| Error::file(trajectory, format!("no pose for frame {i} ({} poses)", poses.len())))?;
                 Ok(SequenceFrame {
                     name: format!("{i:05}"),
-                    image: root.join(format!("image/{i:05}.jpg")),
+                    image: image_dir(root).join(format!("{i:05}.jpg")),
                     intrinsics: INTRINSICS,
                     c2w,
-                    depth: Some(DepthFile { path: root.join(format!("depth/{i:05}.png")), scale: 1000.0, depth_intrinsics: None }),
+                    depth: Some(DepthFile::png(root.join(format!("depth/{i:05}.png")), 1000.0)),
+                    resize_to: None,
+                    timestamp: None,
                 })
             })
             .collect::<Result<_>>()?;
         Ok(Sequence { frames, scene: ScenePreset::Indoor, max_depth_m: 10.0 })
+    }
+
+    /// `image/` (Augmented ICL-NUIM) or `color/` (Open3D's RGBD test data).
+    fn image_dir(root: &Path) -> PathBuf {
+        let color = root.join("color");
+        if !root.join("image").is_dir() && color.is_dir() { color } else { root.join("image") }
+    }
+
+    /// The trajectory of a sequence folder: `trajectory.log`, else the one `.log` whose
+    /// name says trajectory, else the only `.log` (an `odometry.log` holds relative
+    /// poses and is never taken).
+    pub fn find_trajectory(root: &Path) -> Result<PathBuf> {
+        let mut logs: Vec<PathBuf> = std::fs::read_dir(root)
+            .map_err(|e| Error::file(root, e))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|x| x == "log"))
+            .filter(|p| p.file_name().is_some_and(|n| n != "odometry.log"))
+            .collect();
+        logs.sort();
+        if let Some(p) = logs.iter().find(|p| p.file_name().is_some_and(|n| n == "trajectory.log")) {
+            return Ok(p.clone());
+        }
+        let named: Vec<&PathBuf> = logs.iter().filter(|p| p.to_string_lossy().contains("trajectory")).collect();
+        match (named.as_slice(), logs.as_slice()) {
+            ([one], _) => Ok((*one).clone()),
+            ([], [one]) => Ok(one.clone()),
+            _ => Err(Error::file(root, format!("expected one .log trajectory in this folder, found {}", logs.len()))),
+        }
+    }
+
+    /// Every frame of a sequence folder that has both an image and a pose: frames
+    /// 0..N where N is the number of consecutive images from 00000.
+    pub fn load_all(root: &Path) -> Result<Sequence> {
+        let trajectory = find_trajectory(root)?;
+        let poses = read_log(&trajectory)?.len();
+        let dir = image_dir(root);
+        let images = (0..poses).take_while(|i| dir.join(format!("{i:05}.jpg")).is_file()).count();
+        if images == 0 {
+            return Err(Error::file(dir.join("00000.jpg"), "file not found"));
+        }
+        load(root, &trajectory, 0..images)
     }
 
     /// The c2w poses of a Redwood/Open3D `.log` trajectory, in order.
@@ -207,6 +338,8 @@ pub mod kitti_odometry {
                     intrinsics: k,
                     c2w: pose_from_numbers(row, &poses_path, &format!("poses[{i}]"))?,
                     depth: None,
+                    resize_to: None,
+                    timestamp: None,
                 })
             })
             .collect::<Result<_>>()?;

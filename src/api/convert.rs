@@ -1,0 +1,455 @@
+//! The transport-neutral request both front ends build ([`EstimateInput`]), its
+//! validation and decoding into the core's types ([`prepare`]), and the encoding of the
+//! results ([`encode_results`]). Every error names its field the same way for REST and
+//! gRPC: `frames[3].pose`, `frames[0].image`, `proposals[1].depth`, `flows[0].flow`,
+//! `targets[2]`, `options.fusion`.
+
+use std::collections::BTreeMap;
+use std::io::Cursor;
+use std::time::Instant;
+
+use bytes::Bytes;
+
+use super::Limits;
+use super::config::FlowBackend;
+use crate::camera::{Intrinsics, PoseConvention, pose_from_rows, to_camera_to_world};
+use crate::error::{Error, Result};
+use crate::flow::builtin::Preset;
+use crate::grid::{FlowField, Grid, ScalarMap};
+use crate::io::{depth, flo, image as img, kitti_flow, npy, viz};
+use crate::pipeline::{ExternalProposal, Frame, Options, TargetResult};
+
+/// Image bytes: PNG/JPEG, or raw pixels.
+#[derive(Debug, Clone)]
+pub enum ImageInput {
+    Encoded(Bytes),
+    /// `channels` 3 (RGB8) or 1 (gray8).
+    Raw { data: Bytes, width: usize, height: usize, channels: usize },
+}
+
+/// A 4x4 pose as the client sent it.
+#[derive(Debug, Clone)]
+pub struct PoseInput {
+    /// Row-major; must hold 16 numbers.
+    pub matrix: Vec<f64>,
+    pub convention: PoseConvention,
+}
+
+/// One frame as the client sent it; missing parts are errors (or defaults) in [`prepare`].
+#[derive(Debug, Clone, Default)]
+pub struct FrameInput {
+    pub name: Option<String>,
+    pub image: Option<ImageInput>,
+    pub intrinsics: Option<Intrinsics>,
+    pub pose: Option<PoseInput>,
+}
+
+/// How a dense scalar map travels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, utoipa::ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum MapEncoding {
+    /// float32 little-endian, row-major, with width and height.
+    #[default]
+    Float32,
+    /// 16-bit grayscale PNG of round(value * scale).
+    Png16,
+    /// NumPy .npy float32 (height, width).
+    Npy,
+}
+
+/// How a flow field travels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, utoipa::ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum FlowEncoding {
+    /// float32 little-endian (du, dv) pairs, row-major, with width and height.
+    #[default]
+    Float32,
+    /// Middlebury .flo.
+    Flo,
+    /// NumPy .npy float32 (height, width, 2).
+    Npy,
+    /// KITTI 16-bit flow PNG.
+    KittiPng,
+}
+
+/// A dense map as the client sent it.
+#[derive(Debug, Clone)]
+pub struct MapInput {
+    pub encoding: MapEncoding,
+    pub width: usize,
+    pub height: usize,
+    pub scale: Option<f32>,
+    pub data: Bytes,
+}
+
+/// A flow field as the client sent it.
+#[derive(Debug, Clone)]
+pub struct FlowInput {
+    pub encoding: FlowEncoding,
+    pub width: usize,
+    pub height: usize,
+    pub data: Bytes,
+}
+
+#[derive(Debug, Clone)]
+pub struct ProposalInput {
+    pub target: usize,
+    pub depth: MapInput,
+    pub confidence: Option<MapInput>,
+}
+
+#[derive(Debug, Clone)]
+pub struct FlowPairInput {
+    pub target: usize,
+    pub source: usize,
+    pub flow: FlowInput,
+}
+
+/// A target by frame index or by name.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Deserialize, utoipa::ToSchema)]
+#[serde(untagged)]
+pub enum TargetRef {
+    Index(usize),
+    Name(String),
+}
+
+/// Which flow a request asks for; `None`: the server's default.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct FlowChoice {
+    pub backend: Option<FlowBackend>,
+    pub preset: Option<Preset>,
+}
+
+/// How the results are encoded.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OutputSpec {
+    pub encoding: MapEncoding,
+    /// PNG16 depth: stored value per metre.
+    pub depth_scale: f32,
+    pub viz: bool,
+}
+
+/// Default PNG16 depth scale (KITTI's 256 per metre: up to 255.99 m).
+pub const DEFAULT_DEPTH_SCALE: f32 = 256.0;
+/// PNG16 confidence scale: 1.0 is stored as 65534.
+pub const CONFIDENCE_SCALE: f32 = 65534.0;
+
+impl Default for OutputSpec {
+    fn default() -> Self {
+        OutputSpec { encoding: MapEncoding::Float32, depth_scale: DEFAULT_DEPTH_SCALE, viz: false }
+    }
+}
+
+/// One estimate request, whichever transport it came by.
+#[derive(Debug, Clone, Default)]
+pub struct EstimateInput {
+    pub frames: Vec<FrameInput>,
+    /// Intrinsics of the frames that give none.
+    pub intrinsics: Option<Intrinsics>,
+    pub targets: Option<Vec<TargetRef>>,
+    pub proposals: Vec<ProposalInput>,
+    pub flows: Vec<FlowPairInput>,
+    pub options: Options,
+    pub flow: FlowChoice,
+    pub output: OutputSpec,
+}
+
+/// A decoded, validated request, ready for [`super::service::Engine::estimate`].
+#[derive(Debug, Clone)]
+pub struct Prepared {
+    pub frames: Vec<Frame>,
+    pub targets: Option<Vec<usize>>,
+    pub external: BTreeMap<usize, Vec<ExternalProposal>>,
+    pub supplied: BTreeMap<(usize, usize), FlowField>,
+    pub options: Options,
+    pub flow: FlowChoice,
+    pub output: OutputSpec,
+}
+
+/// The width and height of PNG/JPEG bytes from their header, without decoding.
+fn encoded_size(bytes: &[u8]) -> Option<(usize, usize)> {
+    let reader = ::image::ImageReader::new(Cursor::new(bytes)).with_guessed_format().ok()?;
+    let (w, h) = reader.into_dimensions().ok()?;
+    Some((w as usize, h as usize))
+}
+
+fn check_pixels(width: usize, height: usize, field: &str, limits: &Limits) -> Result<()> {
+    let pixels = width.saturating_mul(height);
+    if pixels > limits.max_pixels {
+        return Err(Error::too_large(
+            field,
+            format!("{width}x{height} = {pixels} pixels exceeds the limit of {} pixels per frame (--max-pixels)", limits.max_pixels),
+        ));
+    }
+    Ok(())
+}
+
+/// Decodes one frame's image (after checking its size against the limit).
+pub fn decode_image(image: &ImageInput, field: &str, limits: &Limits) -> Result<Grid<[u8; 3]>> {
+    match image {
+        ImageInput::Encoded(bytes) => {
+            if bytes.is_empty() {
+                return Err(Error::invalid(field, "image is empty (0 bytes)"));
+            }
+            if let Some((w, h)) = encoded_size(bytes) {
+                check_pixels(w, h, field, limits)?;
+            }
+            img::decode_image(bytes).map_err(|m| Error::invalid(field, m))
+        }
+        ImageInput::Raw { data, width, height, channels } => {
+            check_pixels(*width, *height, field, limits)?;
+            img::rgb_from_raw(data, *width, *height, *channels).map_err(|m| Error::invalid(field, format!("raw image: {m}")))
+        }
+    }
+}
+
+/// Checks the principal point lies inside the image: -0.5 <= c <= size - 0.5 (pixel
+/// centres at integers, so the image spans [-0.5, size - 0.5]).
+fn check_principal_point(k: &Intrinsics, width: usize, height: usize, field: &str) -> Result<()> {
+    let inside = |c: f64, n: usize| (-0.5..=n as f64 - 0.5).contains(&c);
+    if !inside(k.cx, width) || !inside(k.cy, height) {
+        return Err(Error::invalid(
+            field,
+            format!("principal point ({}, {}) lies outside the {width}x{height} image", k.cx, k.cy),
+        ));
+    }
+    Ok(())
+}
+
+/// Decodes and validates frame `i`: image, intrinsics (its own, else `default`), pose.
+pub fn decode_frame(i: usize, frame: &FrameInput, default: Option<&Intrinsics>, limits: &Limits) -> Result<Frame> {
+    let field = |name: &str| format!("frames[{i}].{name}");
+    let image = frame.image.as_ref().ok_or_else(|| Error::invalid(field("image"), "missing: every frame needs an image"))?;
+    let k = frame
+        .intrinsics
+        .or(default.copied())
+        .ok_or_else(|| Error::invalid(field("intrinsics"), "missing: give intrinsics for the frame or for the whole window"))?;
+    k.validate(&field("intrinsics"))?;
+    let pose = frame.pose.as_ref().ok_or_else(|| Error::invalid(field("pose"), "missing: every frame needs a 4x4 pose"))?;
+    if pose.matrix.len() != 16 {
+        return Err(Error::invalid(field("pose"), format!("expected 16 numbers (a 4x4 matrix row by row), got {}", pose.matrix.len())));
+    }
+    let rows: [[f64; 4]; 4] = std::array::from_fn(|r| std::array::from_fn(|c| pose.matrix[r * 4 + c]));
+    let c2w = to_camera_to_world(pose_from_rows(&rows, &field("pose"))?, pose.convention);
+    let image = decode_image(image, &field("image"), limits)?;
+    check_principal_point(&k, image.width, image.height, &field("intrinsics"))?;
+    let name = frame.name.clone().filter(|n| !n.is_empty()).unwrap_or_else(|| format!("{i:03}"));
+    Ok(Frame { name, image, intrinsics: k, c2w })
+}
+
+/// Decodes a dense map (depth or confidence).
+pub fn decode_map(map: &MapInput, field: &str) -> Result<ScalarMap> {
+    let bad = |m: String| Error::invalid(field, m);
+    match map.encoding {
+        MapEncoding::Float32 => {
+            let (w, h) = (map.width, map.height);
+            if w == 0 || h == 0 {
+                return Err(bad(format!("float32 maps need a width and height, got {w}x{h}")));
+            }
+            let want = w.checked_mul(h).and_then(|n| n.checked_mul(4)).ok_or_else(|| bad(format!("absurd size {w}x{h}")))?;
+            if map.data.len() != want {
+                return Err(bad(format!("{w}x{h} float32 map needs {want} bytes, got {}", map.data.len())));
+            }
+            let data = map.data.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+            Ok(Grid { width: w, height: h, data })
+        }
+        MapEncoding::Png16 => {
+            let scale = map.scale.ok_or_else(|| Error::invalid(format!("{field}.scale"), "a 16-bit PNG map needs its scale (stored value per unit)"))?;
+            depth::decode_depth_png(&map.data, scale).map_err(bad)
+        }
+        MapEncoding::Npy => npy::decode_npy_map(&map.data).map_err(bad),
+    }
+}
+
+/// Decodes a flow field; KITTI pixels marked invalid become NaN (and are then rejected:
+/// the pipeline needs a dense flow).
+pub fn decode_flow(flow: &FlowInput, field: &str) -> Result<FlowField> {
+    let bad = |m: String| Error::invalid(field, m);
+    match flow.encoding {
+        FlowEncoding::Float32 => {
+            let (w, h) = (flow.width, flow.height);
+            if w == 0 || h == 0 {
+                return Err(bad(format!("float32 flows need a width and height, got {w}x{h}")));
+            }
+            let want = w.checked_mul(h).and_then(|n| n.checked_mul(8)).ok_or_else(|| bad(format!("absurd size {w}x{h}")))?;
+            if flow.data.len() != want {
+                return Err(bad(format!("{w}x{h} float32 flow needs {want} bytes, got {}", flow.data.len())));
+            }
+            let f = |b: &[u8]| f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+            let data = flow.data.chunks_exact(8).map(|b| [f(&b[..4]), f(&b[4..])]).collect();
+            Ok(Grid { width: w, height: h, data })
+        }
+        FlowEncoding::Flo => flo::decode_flo(&flow.data).map_err(bad),
+        FlowEncoding::Npy => npy::decode_npy_flow(&flow.data).map_err(bad),
+        FlowEncoding::KittiPng => {
+            let (mut f, valid) = kitti_flow::decode_kitti_flow_png(&flow.data).map_err(bad)?;
+            for (uv, ok) in f.data.iter_mut().zip(&valid.data) {
+                if !ok {
+                    *uv = [f32::NAN; 2];
+                }
+            }
+            Ok(f)
+        }
+    }
+}
+
+/// Validates and decodes a request within `limits`.
+pub fn prepare(input: EstimateInput, limits: &Limits) -> Result<Prepared> {
+    let n = input.frames.len();
+    if n == 0 {
+        return Err(Error::invalid("frames", "the window has no frames"));
+    }
+    if n > limits.max_frames {
+        return Err(Error::too_large("frames", format!("{n} frames exceed the limit of {} per window (--max-frames)", limits.max_frames)));
+    }
+    if let Some(k) = &input.intrinsics {
+        k.validate("intrinsics")?;
+    }
+    let mut frames = Vec::with_capacity(n);
+    // The first frame that took the window's intrinsics: the others that do must match it.
+    let mut shared_size: Option<(usize, usize, usize)> = None;
+    for (i, f) in input.frames.iter().enumerate() {
+        let frame = decode_frame(i, f, input.intrinsics.as_ref(), limits)?;
+        if f.intrinsics.is_none() {
+            let (w, h) = (frame.image.width, frame.image.height);
+            match shared_size {
+                None => shared_size = Some((i, w, h)),
+                Some((j, w0, h0)) if (w, h) != (w0, h0) => {
+                    return Err(Error::invalid(
+                        format!("frames[{i}].intrinsics"),
+                        format!("missing: the frame is {w}x{h} but frames[{j}] is {w0}x{h0}, so the window's intrinsics cannot fit both; frames of different sizes need their own intrinsics"),
+                    ));
+                }
+                Some(_) => {}
+            }
+        }
+        frames.push(frame);
+    }
+    let targets = input
+        .targets
+        .map(|refs| {
+            if refs.len() > limits.max_targets {
+                return Err(Error::too_large("targets", format!("{} targets exceed the limit of {} per request (--max-targets)", refs.len(), limits.max_targets)));
+            }
+            refs.iter()
+                .enumerate()
+                .map(|(i, r)| match r {
+                    TargetRef::Index(t) => Ok(*t),
+                    TargetRef::Name(name) => frames
+                        .iter()
+                        .position(|f| &f.name == name)
+                        .ok_or_else(|| Error::invalid(format!("targets[{i}]"), format!("no frame is named '{name}'"))),
+                })
+                .collect::<Result<Vec<_>>>()
+        })
+        .transpose()?;
+    let in_range = |field: String, t: usize| {
+        if t < n { Ok(t) } else { Err(Error::invalid(field, format!("frame {t} is out of range (the window has {n} frames)"))) }
+    };
+    let mut external: BTreeMap<usize, Vec<ExternalProposal>> = BTreeMap::new();
+    for (k, p) in input.proposals.iter().enumerate() {
+        let t = in_range(format!("proposals[{k}].target"), p.target)?;
+        let depth = decode_map(&p.depth, &format!("proposals[{k}].depth"))?;
+        let confidence = p.confidence.as_ref().map(|c| decode_map(c, &format!("proposals[{k}].confidence"))).transpose()?;
+        external.entry(t).or_default().push(ExternalProposal { depth, confidence });
+    }
+    let mut supplied = BTreeMap::new();
+    for (k, f) in input.flows.iter().enumerate() {
+        let t = in_range(format!("flows[{k}].target"), f.target)?;
+        let s = in_range(format!("flows[{k}].source"), f.source)?;
+        if t == s {
+            return Err(Error::invalid(format!("flows[{k}]"), format!("target and source are both frame {t}")));
+        }
+        let field = format!("flows[{k}].flow");
+        let flow = decode_flow(&f.flow, &field)?;
+        let tf = &frames[t].image;
+        if !flow.same_size(tf) {
+            return Err(Error::invalid(field, format!("flow is {}x{} but frame '{}' is {}x{}", flow.width, flow.height, frames[t].name, tf.width, tf.height)));
+        }
+        if supplied.insert((t, s), flow).is_some() {
+            return Err(Error::invalid(format!("flows[{k}]"), format!("a second flow for target {t} and source {s}")));
+        }
+    }
+    let out = input.output;
+    if !(out.depth_scale.is_finite() && out.depth_scale > 0.0) {
+        return Err(Error::invalid("options.depth_scale", format!("must be a finite number > 0, got {}", out.depth_scale)));
+    }
+    Ok(Prepared { frames, targets, external, supplied, options: input.options, flow: input.flow, output: out })
+}
+
+/// A map encoded for the response.
+#[derive(Debug, Clone)]
+pub struct EncodedMap {
+    pub encoding: MapEncoding,
+    pub width: usize,
+    pub height: usize,
+    /// PNG16: stored value per unit.
+    pub scale: Option<f32>,
+    pub data: Vec<u8>,
+}
+
+/// One target's maps encoded for the response.
+#[derive(Debug, Clone)]
+pub struct EncodedTarget {
+    pub depth: EncodedMap,
+    pub confidence: EncodedMap,
+    pub viz_png: Option<Vec<u8>>,
+}
+
+/// Encodes a map; `field` names the option to blame when PNG16 cannot hold it.
+pub fn encode_map(map: &ScalarMap, encoding: MapEncoding, scale: f32, field: &str) -> Result<EncodedMap> {
+    let (data, scale) = match encoding {
+        MapEncoding::Float32 => (map.data.iter().flat_map(|v| v.to_le_bytes()).collect(), None),
+        MapEncoding::Npy => (npy::encode_npy_map(map), None),
+        MapEncoding::Png16 => (depth::encode_depth_png16(map, scale).map_err(|m| Error::invalid(field, format!("cannot encode as PNG16: {m}")))?, Some(scale)),
+    };
+    Ok(EncodedMap { encoding, width: map.width, height: map.height, scale, data })
+}
+
+/// Encodes every target's depth, confidence and (when asked) colourised depth.
+pub fn encode_results(results: &[TargetResult], output: &OutputSpec) -> Result<Vec<EncodedTarget>> {
+    results
+        .iter()
+        .map(|r| {
+            Ok(EncodedTarget {
+                depth: encode_map(&r.depth, output.encoding, output.depth_scale, "options.depth_scale")?,
+                confidence: encode_map(&r.confidence, output.encoding, CONFIDENCE_SCALE, "options.output_encoding")?,
+                viz_png: if output.viz {
+                    Some(img::encode_png_rgb(&viz::depth_to_rgb(&r.depth, None)).map_err(|m| Error::Internal(format!("viz PNG: {m}")))?)
+                } else {
+                    None
+                },
+            })
+        })
+        .collect()
+}
+
+/// Stage times of one request on its worker, ms.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, utoipa::ToSchema)]
+pub struct ServiceTimings {
+    pub queue_ms: f64,
+    pub decode_ms: f64,
+    pub flow_ms: f64,
+    pub refine_ms: f64,
+    pub proposal_ms: f64,
+    pub fusion_ms: f64,
+    pub encode_ms: f64,
+    pub total_ms: f64,
+}
+
+impl ServiceTimings {
+    /// Sums the core's per-target timings into the request's.
+    pub fn add_targets(&mut self, results: &[TargetResult]) {
+        for r in results {
+            self.flow_ms += r.timings.flow_ms;
+            self.refine_ms += r.timings.refine_ms;
+            self.proposal_ms += r.timings.proposal_ms;
+            self.fusion_ms += r.timings.fusion_ms;
+        }
+    }
+}
+
+/// Milliseconds since `t`.
+pub fn ms_since(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}

@@ -1,0 +1,148 @@
+//! The service: REST ([`rest`], axum) and gRPC ([`grpc`], tonic) front ends over one
+//! inference handle ([`service::Inference`]) that runs the core [`crate::pipeline`] on
+//! dedicated worker threads fed by a bounded queue.
+//!
+//! ```text
+//!   REST (axum) ─┐                    ┌─ worker thread ─┐
+//!                ├─ service::Inference ─ bounded queue ─┤   decode → pipeline::estimate → encode
+//!   gRPC (tonic) ┘  (limits, deadline)  └─ worker thread ─┘   (catch_unwind per request)
+//! ```
+//!
+//! Both front ends turn their wire format into the same transport-neutral
+//! [`convert::EstimateInput`], which [`convert`] validates and decodes with the same field
+//! names (`frames[3].pose`, ...); every failure is one [`crate::Error`], mapped once to an
+//! HTTP status and a gRPC code in [`error`].
+
+pub mod config;
+pub mod convert;
+pub mod error;
+pub mod grpc;
+pub mod metrics;
+pub mod rest;
+pub mod server;
+pub mod service;
+pub mod track;
+
+use std::net::SocketAddr;
+use std::time::Duration;
+
+use clap::{Args, ValueEnum};
+
+pub use server::{Server, serve};
+
+use self::config::{FlowArgs, FusionArgs};
+
+/// The generated protobuf types and tonic service of `proto/flowdepth/v1/flowdepth.proto`.
+pub mod pb {
+    #![allow(clippy::all, missing_docs)]
+    tonic::include_proto!("flowdepth.v1");
+
+    /// The encoded file descriptor set of the proto (served by gRPC reflection).
+    pub const FILE_DESCRIPTOR_SET: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/flowdepth_descriptor.bin"));
+}
+
+/// `flowdepth serve`: every flag is also an environment variable.
+#[derive(Args, Debug, Clone)]
+pub struct ServeArgs {
+    /// Address of the REST API, and of gRPC too unless --grpc-listen splits them (port 0:
+    /// any free port; the bound addresses are logged as `listening`).
+    #[arg(long, env = "FLOWDEPTH_LISTEN", default_value = "0.0.0.0:8080")]
+    pub listen: SocketAddr,
+    /// Serve gRPC on this address instead of on --listen.
+    #[arg(long, env = "FLOWDEPTH_GRPC_LISTEN")]
+    pub grpc_listen: Option<SocketAddr>,
+    /// Inference worker threads: requests computed at once.
+    #[arg(long, env = "FLOWDEPTH_WORKERS", default_value_t = 2)]
+    pub workers: usize,
+    /// Requests waiting for a worker; beyond, HTTP 429 / RESOURCE_EXHAUSTED with Retry-After.
+    #[arg(long, env = "FLOWDEPTH_QUEUE", default_value_t = 8)]
+    pub queue: usize,
+    /// Per-request deadline in milliseconds (504 / DEADLINE_EXCEEDED); a shorter gRPC
+    /// client deadline (grpc-timeout) wins.
+    #[arg(long, env = "FLOWDEPTH_DEADLINE_MS", default_value_t = 60_000)]
+    pub deadline_ms: u64,
+    /// Largest request: REST body and gRPC message, bytes.
+    #[arg(long, env = "FLOWDEPTH_MAX_REQUEST_BYTES", default_value_t = 64 << 20)]
+    pub max_request_bytes: usize,
+    /// Most frames in one window.
+    #[arg(long, env = "FLOWDEPTH_MAX_FRAMES", default_value_t = 16)]
+    pub max_frames: usize,
+    /// Most pixels (width x height) of one frame.
+    #[arg(long, env = "FLOWDEPTH_MAX_PIXELS", default_value_t = 1 << 22)]
+    pub max_pixels: usize,
+    /// Most targets in one request.
+    #[arg(long, env = "FLOWDEPTH_MAX_TARGETS", default_value_t = 16)]
+    pub max_targets: usize,
+    /// Track: most frames held in a stream's sliding window.
+    #[arg(long, env = "FLOWDEPTH_TRACK_WINDOW_FRAMES", default_value_t = 8)]
+    pub track_window_frames: usize,
+    /// Track: most decoded image bytes (width x height x 3 per frame) held per stream.
+    #[arg(long, env = "FLOWDEPTH_TRACK_WINDOW_BYTES", default_value_t = 64 << 20)]
+    pub track_window_bytes: usize,
+    /// Require `Authorization: Bearer TOKEN` (gRPC metadata `authorization`) on the API;
+    /// health, readiness, metrics and docs stay open.
+    #[arg(long, env = "FLOWDEPTH_AUTH_TOKEN", hide_env_values = true)]
+    pub auth_token: Option<String>,
+    /// Log format on stderr.
+    #[arg(long, env = "FLOWDEPTH_LOG_FORMAT", default_value = "text")]
+    pub log_format: LogFormat,
+    /// After SIGTERM/SIGINT: how long in-flight requests may take to finish, seconds.
+    #[arg(long, env = "FLOWDEPTH_DRAIN_TIMEOUT_S", default_value_t = 30)]
+    pub drain_timeout_s: u64,
+    #[command(flatten)]
+    pub flow: FlowArgs,
+    #[command(flatten)]
+    pub fusion: FusionArgs,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum LogFormat {
+    Text,
+    Json,
+}
+
+/// What the service enforces (from [`ServeArgs`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Limits {
+    pub max_request_bytes: usize,
+    pub max_frames: usize,
+    pub max_pixels: usize,
+    pub max_targets: usize,
+    pub workers: usize,
+    pub queue: usize,
+    pub deadline: Duration,
+    pub track_window_frames: usize,
+    pub track_window_bytes: usize,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            max_request_bytes: 64 << 20,
+            max_frames: 16,
+            max_pixels: 1 << 22,
+            max_targets: 16,
+            workers: 2,
+            queue: 8,
+            deadline: Duration::from_secs(60),
+            track_window_frames: 8,
+            track_window_bytes: 64 << 20,
+        }
+    }
+}
+
+impl ServeArgs {
+    pub fn limits(&self) -> Limits {
+        Limits {
+            max_request_bytes: self.max_request_bytes,
+            max_frames: self.max_frames,
+            max_pixels: self.max_pixels,
+            max_targets: self.max_targets,
+            workers: self.workers.max(1),
+            queue: self.queue,
+            deadline: Duration::from_millis(self.deadline_ms.max(1)),
+            track_window_frames: self.track_window_frames.max(2),
+            track_window_bytes: self.track_window_bytes,
+        }
+    }
+}

@@ -1,0 +1,317 @@
+//! The inference handle both front ends share: the loaded flow and fusion ([`Engine`]),
+//! a fixed pool of worker threads fed by a bounded queue ([`Inference`]), deadlines, and
+//! panic isolation. The async runtime only parses and waits; every decode, estimate and
+//! encode runs on a worker.
+
+use std::panic::{AssertUnwindSafe, catch_unwind};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use rand::SeedableRng;
+
+use super::Limits;
+use super::config::FlowBackend;
+use super::convert::{FlowChoice, Prepared};
+use super::metrics::Metrics;
+use crate::error::{Error, Result};
+use crate::flow::FlowEstimator;
+use crate::flow::builtin::{BuiltinFlow, Preset};
+use crate::flow::supplied::SuppliedFlows;
+use crate::fusion::{FusionMode, Fusions};
+use crate::pipeline::{self, Request, TargetResult};
+use crate::select::ScenePreset;
+
+/// What a worker runs requests with: the flows, the fusions and the limits.
+pub struct Engine {
+    /// The server's flow (from `--flow`, `--flow-preset`, `--flow-model`).
+    pub default_flow: Box<dyn FlowEstimator>,
+    pub default_backend: FlowBackend,
+    pub default_preset: Preset,
+    /// The built-in flow at each preset, for requests that ask for another one.
+    builtin: Vec<(Preset, Box<dyn FlowEstimator>)>,
+    pub fusions: Fusions,
+    pub limits: Limits,
+    /// Loaded model files (flow, fusion), for `Info`.
+    pub models: Vec<String>,
+}
+
+impl Engine {
+    pub fn new(default_flow: Box<dyn FlowEstimator>, default_backend: FlowBackend, default_preset: Preset, fusions: Fusions, limits: Limits, models: Vec<String>) -> Engine {
+        let builtin = Preset::ALL.into_iter().map(|p| (p, Box::new(BuiltinFlow::new(p)) as Box<dyn FlowEstimator>)).collect();
+        Engine { default_flow, default_backend, default_preset, builtin, fusions, limits, models }
+    }
+
+    /// The flow a request asked for.
+    pub fn flow_for(&self, choice: &FlowChoice) -> Result<&Box<dyn FlowEstimator>> {
+        let builtin = |p: Preset| &self.builtin.iter().find(|(q, _)| *q == p).expect("every preset").1;
+        match (choice.backend, choice.preset) {
+            (Some(FlowBackend::Onnx), Some(_)) => {
+                Err(Error::invalid("options.flow_preset", "presets are for the builtin flow backend, not onnx"))
+            }
+            (Some(FlowBackend::Onnx), None) if self.default_backend == FlowBackend::Onnx => Ok(&self.default_flow),
+            (Some(FlowBackend::Onnx), None) => Err(Error::invalid(
+                "options.flow_backend",
+                "onnx flow was asked for but no flow model is loaded (start the server with --flow onnx --flow-model M)",
+            )),
+            (None, None) => Ok(&self.default_flow),
+            (_, Some(p)) if self.default_backend == FlowBackend::Builtin && p == self.default_preset => Ok(&self.default_flow),
+            (_, Some(p)) => Ok(builtin(p)),
+            (Some(FlowBackend::Builtin), None) if self.default_backend == FlowBackend::Builtin => Ok(&self.default_flow),
+            (Some(FlowBackend::Builtin), None) => Ok(builtin(self.default_preset)),
+        }
+    }
+
+    /// Runs the pipeline on a decoded request: the client's flows where it sent them, the
+    /// asked-for flow for the other pairs.
+    pub fn estimate(&self, prepared: &mut Prepared) -> Result<Vec<TargetResult>> {
+        let estimator = self.flow_for(&prepared.flow)?;
+        let flows = SuppliedFlows { flows: std::mem::take(&mut prepared.supplied), fallback: Some(estimator) };
+        let request = Request {
+            frames: &prepared.frames,
+            targets: prepared.targets.as_deref(),
+            options: &prepared.options,
+            external: &prepared.external,
+        };
+        pipeline::estimate(&request, &flows, &self.fusions)
+    }
+
+    /// One small estimate through the loaded flow and fusion: a 64 x 48 synthetic room,
+    /// three frames.
+    pub fn warm_up(&self) -> Result<()> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let (frames, _) = crate::eval::fusion_data::synthetic_sequence(&mut rng, ScenePreset::Indoor, 64, 48, 3);
+        let options = pipeline::Options { scene: ScenePreset::Indoor, ..pipeline::Options::default() };
+        let external = Default::default();
+        let request = Request { frames: &frames, targets: None, options: &options, external: &external };
+        let results = pipeline::estimate(&request, &self.default_flow, &self.fusions)?;
+        if results.is_empty() {
+            return Err(Error::Internal("warm-up produced no result".into()));
+        }
+        Ok(())
+    }
+
+    pub fn default_fusion(&self) -> FusionMode {
+        self.fusions.default_mode()
+    }
+}
+
+/// What a job learns when a worker picks it up.
+#[derive(Debug, Clone, Copy)]
+pub struct JobContext {
+    /// Time spent waiting in the queue, ms.
+    pub queue_ms: f64,
+}
+
+type Job = Box<dyn FnOnce(&Engine) + Send>;
+
+/// The inference handle: submit a job, get its result or a clear refusal.
+pub struct Inference {
+    engine: Arc<Engine>,
+    sender: Mutex<Option<SyncSender<Job>>>,
+    workers: Mutex<Vec<JoinHandle<()>>>,
+    /// Jobs queued or running.
+    pending: Arc<AtomicUsize>,
+    /// Exponential moving average of a job's run time, microseconds (for Retry-After).
+    average_us: Arc<AtomicU64>,
+    metrics: Arc<Metrics>,
+}
+
+impl Inference {
+    /// Starts `engine.limits.workers` worker threads behind a queue of
+    /// `engine.limits.queue` places.
+    pub fn start(engine: Engine, metrics: Arc<Metrics>) -> Result<Arc<Inference>> {
+        let limits = engine.limits;
+        let engine = Arc::new(engine);
+        let (sender, receiver) = sync_channel::<Job>(limits.queue);
+        let receiver = Arc::new(Mutex::new(receiver));
+        let workers = (0..limits.workers)
+            .map(|i| {
+                let (engine, receiver) = (engine.clone(), receiver.clone());
+                std::thread::Builder::new()
+                    .name(format!("flowdepth-worker-{i}"))
+                    .spawn(move || worker(&engine, &receiver))
+                    .map_err(|e| Error::Internal(format!("cannot start a worker thread: {e}")))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Arc::new(Inference {
+            engine,
+            sender: Mutex::new(Some(sender)),
+            workers: Mutex::new(workers),
+            pending: Arc::new(AtomicUsize::new(0)),
+            average_us: Arc::new(AtomicU64::new(200_000)),
+            metrics,
+        }))
+    }
+
+    pub fn engine(&self) -> &Engine {
+        &self.engine
+    }
+
+    pub fn limits(&self) -> &Limits {
+        &self.engine.limits
+    }
+
+    /// Jobs queued or running now.
+    pub fn pending(&self) -> usize {
+        self.pending.load(Ordering::Relaxed)
+    }
+
+    /// Runs `f` on a worker by `deadline`. A full queue is [`Error::Overloaded`] at once; a
+    /// job still waiting at its deadline is dropped unrun; a panic in `f` is
+    /// [`Error::Internal`] for this job only.
+    pub async fn run<T, F>(&self, deadline: Instant, f: F) -> Result<T>
+    where
+        T: Send + 'static,
+        F: FnOnce(&Engine, JobContext) -> Result<T> + Send + 'static,
+    {
+        let (tx, rx) = tokio::sync::oneshot::channel::<Result<T>>();
+        let enqueued = Instant::now();
+        let abandoned = Arc::new(AtomicBool::new(false));
+        let (pending, average_us, metrics, gone) = (self.pending.clone(), self.average_us.clone(), self.metrics.clone(), abandoned.clone());
+        let job: Job = Box::new(move |engine: &Engine| {
+            let waited = enqueued.elapsed();
+            metrics.observe_stage("queue", waited);
+            metrics.queue_depth.dec();
+            let result = if gone.load(Ordering::Relaxed) || tx.is_closed() {
+                None
+            } else if Instant::now() >= deadline {
+                Some(Err(Error::DeadlineExceeded(format!("the request waited {:.0} ms in the queue, past its deadline", waited.as_secs_f64() * 1e3))))
+            } else {
+                let started = Instant::now();
+                let ctx = JobContext { queue_ms: waited.as_secs_f64() * 1e3 };
+                let r = catch_unwind(AssertUnwindSafe(|| f(engine, ctx))).unwrap_or_else(|panic| {
+                    let what = panic
+                        .downcast_ref::<&str>()
+                        .map(|s| s.to_string())
+                        .or_else(|| panic.downcast_ref::<String>().cloned())
+                        .unwrap_or_else(|| "unknown panic".into());
+                    tracing::error!(panic = %what, "a request panicked; it gets INTERNAL, the server goes on");
+                    metrics.panics.inc();
+                    Err(Error::Internal(format!("the request failed unexpectedly ({what})")))
+                });
+                let us = started.elapsed().as_micros() as u64;
+                let old = average_us.load(Ordering::Relaxed);
+                average_us.store((old * 7 + us) / 8, Ordering::Relaxed);
+                Some(r)
+            };
+            pending.fetch_sub(1, Ordering::Relaxed);
+            if let Some(r) = result {
+                let _ = tx.send(r);
+            }
+        });
+        let sender = self.sender.lock().unwrap_or_else(|p| p.into_inner()).clone();
+        let Some(sender) = sender else {
+            return Err(Error::Unavailable("the server is shutting down".into()));
+        };
+        self.pending.fetch_add(1, Ordering::Relaxed);
+        self.metrics.queue_depth.inc();
+        match sender.try_send(job) {
+            Ok(()) => {}
+            Err(TrySendError::Full(_)) => {
+                self.pending.fetch_sub(1, Ordering::Relaxed);
+                self.metrics.queue_depth.dec();
+                return Err(self.overloaded());
+            }
+            Err(TrySendError::Disconnected(_)) => {
+                self.pending.fetch_sub(1, Ordering::Relaxed);
+                self.metrics.queue_depth.dec();
+                return Err(Error::Unavailable("the server is shutting down".into()));
+            }
+        }
+        let timeout = tokio::time::timeout_at(deadline.into(), rx).await;
+        match timeout {
+            Ok(Ok(result)) => result,
+            Ok(Err(_)) => Err(Error::Internal("the worker dropped the request".into())),
+            Err(_) => {
+                abandoned.store(true, Ordering::Relaxed);
+                Err(Error::DeadlineExceeded(format!(
+                    "no result within {:.0} ms",
+                    deadline.saturating_duration_since(enqueued).as_secs_f64() * 1e3
+                )))
+            }
+        }
+    }
+
+    fn overloaded(&self) -> Error {
+        let limits = self.limits();
+        let average = self.average_us.load(Ordering::Relaxed) as f64 / 1e6;
+        let wait = (limits.queue + limits.workers) as f64 * average / limits.workers as f64;
+        Error::Overloaded {
+            message: format!("all {} workers are busy and the queue of {} is full", limits.workers, limits.queue),
+            retry_after_s: wait.ceil().max(1.0) as u64,
+        }
+    }
+
+    /// Stops taking jobs; the queued and running ones still finish. Waits for the workers
+    /// up to `timeout`; true when they all finished.
+    pub fn shutdown(&self, timeout: Duration) -> bool {
+        self.sender.lock().unwrap_or_else(|p| p.into_inner()).take();
+        let started = Instant::now();
+        while started.elapsed() < timeout {
+            let workers = self.workers.lock().unwrap_or_else(|p| p.into_inner());
+            if workers.iter().all(|w| w.is_finished()) {
+                return true;
+            }
+            drop(workers);
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        false
+    }
+}
+
+fn worker(engine: &Engine, receiver: &Mutex<Receiver<Job>>) {
+    loop {
+        let job = {
+            let receiver = receiver.lock().unwrap_or_else(|p| p.into_inner());
+            receiver.recv()
+        };
+        match job {
+            Ok(job) => job(engine),
+            Err(_) => return,
+        }
+    }
+}
+
+/// A finished estimate, for a front end to turn into its response (on the worker).
+pub struct Estimated {
+    pub prepared: Prepared,
+    pub results: Vec<TargetResult>,
+    pub encoded: Vec<super::convert::EncodedTarget>,
+    pub timings: super::convert::ServiceTimings,
+}
+
+/// The whole of one estimate on a worker: `parse` (the transport's body into the neutral
+/// input), decode and validate, the pipeline, encode, then `respond` (the transport's
+/// response); each stage timed into the metrics and the response's timings.
+pub fn estimate_job<R>(
+    engine: &Engine,
+    ctx: JobContext,
+    metrics: &Metrics,
+    parse: impl FnOnce() -> Result<super::convert::EstimateInput>,
+    respond: impl FnOnce(&Estimated) -> Result<R>,
+) -> Result<R> {
+    use super::convert::{ServiceTimings, encode_results, ms_since, prepare};
+    let started = Instant::now();
+    let mut timings = ServiceTimings { queue_ms: ctx.queue_ms, ..ServiceTimings::default() };
+    let mut prepared = prepare(parse()?, &engine.limits)?;
+    timings.decode_ms = ms_since(started);
+    metrics.observe_stage_ms("decode", timings.decode_ms);
+    let results = engine.estimate(&mut prepared)?;
+    timings.add_targets(&results);
+    for (stage, ms) in [("flow", timings.flow_ms), ("refine", timings.refine_ms), ("proposal", timings.proposal_ms), ("fusion", timings.fusion_ms)] {
+        metrics.observe_stage_ms(stage, ms);
+    }
+    let encoding = Instant::now();
+    let encoded = encode_results(&results, &prepared.output)?;
+    let mut done = Estimated { prepared, results, encoded, timings };
+    // The encode time includes building the response, so it is measured twice: once
+    // before `respond` (for the response itself) and once after (for the metrics).
+    done.timings.encode_ms = ms_since(encoding);
+    done.timings.total_ms = ctx.queue_ms + ms_since(started);
+    let response = respond(&done)?;
+    metrics.observe_stage_ms("encode", ms_since(encoding));
+    Ok(response)
+}

@@ -1,0 +1,160 @@
+//! The sliding window behind `Track`: frames arrive one at a time; each is a target as
+//! soon as it arrives, with the nearest earlier frame of the window whose baseline exceeds
+//! the threshold as its source. The window never holds more than its bounds: a frame
+//! count and the decoded image bytes (width x height x 3 per frame); the oldest frames go
+//! first.
+
+use std::collections::VecDeque;
+
+use super::Limits;
+use super::convert::{EncodedTarget, FlowChoice, FrameInput, OutputSpec, decode_frame, encode_results};
+use super::metrics::Metrics;
+use super::service::{Engine, JobContext};
+use crate::camera::centre;
+use crate::error::{Error, Result};
+use crate::flow::supplied::SuppliedFlows;
+use crate::pipeline::{self, Frame, Options, Request, TargetResult};
+use crate::select::select_sources;
+
+/// Why a frame got no depth.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SkipKind {
+    NoSource,
+    InvalidFrame,
+    Overloaded,
+    TooLarge,
+    DeadlineExceeded,
+}
+
+#[derive(Debug)]
+pub enum TrackOutcome {
+    /// The frame's depth; `names` are the window's frame names (indices of `result` refer
+    /// to them).
+    Depth { result: Box<TargetResult>, encoded: Box<EncodedTarget>, names: Vec<String> },
+    Skip { kind: SkipKind, message: String },
+}
+
+/// What one frame led to, and the window after it.
+#[derive(Debug)]
+pub struct TrackStep {
+    pub outcome: TrackOutcome,
+    pub window_frames: usize,
+    pub window_bytes: usize,
+}
+
+/// One stream's window and settings.
+pub struct TrackWindow {
+    frames: VecDeque<Frame>,
+    bytes: usize,
+    max_frames: usize,
+    max_bytes: usize,
+    options: Options,
+    flow: FlowChoice,
+    output: OutputSpec,
+}
+
+fn frame_bytes(f: &Frame) -> usize {
+    f.image.width * f.image.height * 3
+}
+
+impl TrackWindow {
+    pub fn new(limits: &Limits, options: Options, flow: FlowChoice, output: OutputSpec) -> TrackWindow {
+        TrackWindow {
+            frames: VecDeque::new(),
+            bytes: 0,
+            max_frames: limits.track_window_frames.max(2),
+            max_bytes: limits.track_window_bytes,
+            options,
+            flow,
+            output,
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.frames.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.frames.is_empty()
+    }
+
+    pub fn bytes(&self) -> usize {
+        self.bytes
+    }
+
+    fn step(&self, outcome: TrackOutcome) -> TrackStep {
+        TrackStep { outcome, window_frames: self.frames.len(), window_bytes: self.bytes }
+    }
+
+    fn skip(&self, kind: SkipKind, message: impl Into<String>) -> TrackStep {
+        self.step(TrackOutcome::Skip { kind, message: message.into() })
+    }
+
+    /// Adds frame number `sequence` of the stream and estimates its depth when it has a
+    /// source. Bad input is a skip; only a failure of the server is an error.
+    pub fn push(&mut self, engine: &Engine, sequence: u64, input: Result<FrameInput>, _ctx: JobContext, metrics: &Metrics) -> Result<TrackStep> {
+        let started = std::time::Instant::now();
+        let decoded = input.and_then(|f| decode_frame(sequence as usize, &f, None, &engine.limits));
+        let frame = match decoded {
+            Ok(f) => f,
+            Err(e @ Error::TooLarge { .. }) => return Ok(self.skip(SkipKind::TooLarge, e.to_string())),
+            Err(e @ Error::InvalidInput { .. }) => return Ok(self.skip(SkipKind::InvalidFrame, e.to_string())),
+            Err(e) => return Err(e),
+        };
+        metrics.observe_stage("decode", started.elapsed());
+        if let Some(held) = self.frames.iter().find(|f| f.name == frame.name) {
+            return Ok(self.skip(SkipKind::InvalidFrame, format!("frames[{sequence}].name: '{}' is already in the window", held.name)));
+        }
+        let size = frame_bytes(&frame);
+        if size > self.max_bytes {
+            return Ok(self.skip(
+                SkipKind::TooLarge,
+                format!("frames[{sequence}].image: {size} bytes decoded exceed the window's bound of {} bytes (--track-window-bytes)", self.max_bytes),
+            ));
+        }
+        while self.frames.len() >= self.max_frames || self.bytes + size > self.max_bytes {
+            let old = self.frames.pop_front().expect("non-empty while over the bound");
+            self.bytes -= frame_bytes(&old);
+        }
+        self.bytes += size;
+        self.frames.push_back(frame);
+        self.frames.make_contiguous();
+        let frames = self.frames.as_slices().0;
+        let target = frames.len() - 1;
+        let centres: Vec<_> = frames.iter().map(|f| centre(&f.c2w)).collect();
+        let threshold = self.options.threshold_m();
+        if select_sources(&centres, target, threshold).is_empty() {
+            let farthest = centres.iter().map(|c| (c - centres[target]).norm()).fold(0.0f64, f64::max);
+            let held = frames.len();
+            return Ok(self.skip(
+                SkipKind::NoSource,
+                format!("no frame of the window ({held} frames) is more than {threshold} m from this one yet (the farthest is {farthest:.3} m)"),
+            ));
+        }
+        let estimator = match engine.flow_for(&self.flow) {
+            Ok(e) => e,
+            Err(e) => return Ok(self.skip(SkipKind::InvalidFrame, e.to_string())),
+        };
+        let flows = SuppliedFlows { flows: Default::default(), fallback: Some(estimator) };
+        let external = Default::default();
+        let request = Request { frames, targets: Some(&[target]), options: &self.options, external: &external };
+        let mut results = match pipeline::estimate(&request, &flows, &engine.fusions) {
+            Ok(r) => r,
+            Err(e @ Error::InvalidInput { .. }) => return Ok(self.skip(SkipKind::InvalidFrame, e.to_string())),
+            Err(e) => return Err(e),
+        };
+        let names = frames.iter().map(|f| f.name.clone()).collect();
+        let result = results.remove(0);
+        for (stage, ms) in [("flow", result.timings.flow_ms), ("refine", result.timings.refine_ms), ("fusion", result.timings.fusion_ms)] {
+            metrics.observe_stage_ms(stage, ms);
+        }
+        let encoding = std::time::Instant::now();
+        let encoded = match encode_results(std::slice::from_ref(&result), &self.output) {
+            Ok(mut e) => e.remove(0),
+            Err(e @ Error::InvalidInput { .. }) => return Ok(self.skip(SkipKind::InvalidFrame, e.to_string())),
+            Err(e) => return Err(e),
+        };
+        metrics.observe_stage("encode", encoding.elapsed());
+        Ok(self.step(TrackOutcome::Depth { result: Box::new(result), encoded: Box::new(encoded), names }))
+    }
+}

@@ -1,0 +1,337 @@
+//! The bad-input table: every case gets its documented 4xx (REST) or gRPC code and a
+//! message naming the problem, never a 5xx or a panic, and the server answers a good
+//! request right after each.
+
+mod api_support;
+
+use api_support::*;
+use base64::Engine as _;
+use base64::engine::general_purpose::STANDARD as BASE64;
+use flowdepth::api::pb;
+use flowdepth::io::npy::{encode_npy_flow, encode_npy_map};
+use flowdepth::grid::Grid;
+use serde_json::{Value, json};
+
+/// How a case is sent.
+enum Send {
+    Json(Value),
+    Raw { content_type: &'static str, body: Vec<u8> },
+    Multipart(Vec<(&'static str, Vec<u8>)>),
+    Token(Option<&'static str>),
+    Query(&'static str, Value),
+    Grpc(pb::EstimateRequest),
+    GrpcToken(Option<&'static str>, pb::EstimateRequest),
+}
+
+struct Case {
+    name: &'static str,
+    send: Send,
+    /// HTTP status, or the gRPC code for gRPC cases.
+    want: u16,
+    grpc: Option<tonic::Code>,
+    /// Substrings the message must contain (the field and the problem).
+    says: &'static [&'static str],
+}
+
+fn base() -> Value {
+    let f = frames(48, 36, 3, 3);
+    let mut r = request_json(&f);
+    r["options"]["refine"] = json!(false);
+    r
+}
+
+fn base_pb() -> pb::EstimateRequest {
+    let f = frames(48, 36, 3, 3);
+    let mut r = request_pb(&f);
+    r.options.as_mut().unwrap().refine = Some(false);
+    r
+}
+
+fn with(mut r: Value, edit: impl FnOnce(&mut Value)) -> Value {
+    edit(&mut r);
+    r
+}
+
+fn with_pb(mut r: pb::EstimateRequest, edit: impl FnOnce(&mut pb::EstimateRequest)) -> pb::EstimateRequest {
+    edit(&mut r);
+    r
+}
+
+fn f32_b64(v: &[f32]) -> String {
+    BASE64.encode(v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>())
+}
+
+fn cases() -> Vec<Case> {
+    let valid_png = b64(&base()["frames"][0]["image"]["data"]);
+    let truncated = BASE64.encode(&valid_png[..valid_png.len() / 2]);
+    let (w, h) = (48usize, 36usize);
+    let json_case = |name, r: Value, want, says| Case { name, send: Send::Json(r), want, grpc: None, says };
+    let grpc_case = |name, r: pb::EstimateRequest, code, says| Case { name, send: Send::Grpc(r), want: 0, grpc: Some(code), says };
+    let bad = tonic::Code::InvalidArgument;
+    vec![
+        json_case("corrupt PNG", with(base(), |r| r["frames"][0]["image"]["data"] = json!(BASE64.encode(b"\x89PNG\r\n\x1a\nthis is not a png"))), 400, &["frames[0].image", "not a valid PNG or JPEG"]),
+        json_case("truncated PNG", with(base(), |r| r["frames"][1]["image"]["data"] = json!(truncated)), 400, &["frames[1].image", "not a valid PNG or JPEG"]),
+        json_case("empty image", with(base(), |r| r["frames"][1]["image"]["data"] = json!("")), 400, &["frames[1].image", "empty"]),
+        json_case(
+            "raw buffer of the wrong length",
+            with(base(), |r| r["frames"][1]["image"] = json!({"data": BASE64.encode(vec![7u8; w * h * 3 - 5]), "format": "rgb8", "width": w, "height": h})),
+            400,
+            &["frames[1].image", "raw image: truncated: expected 5184 bytes, got 5179"],
+        ),
+        json_case(
+            "raw image without its size",
+            with(base(), |r| r["frames"][1]["image"] = json!({"data": BASE64.encode(vec![7u8; 12]), "format": "gray8"})),
+            400,
+            &["frames[1].image", "width and height"],
+        ),
+        json_case(
+            "frames of different sizes without per-frame intrinsics",
+            with(base(), |r| {
+                r["intrinsics"] = r["frames"][0]["intrinsics"].clone();
+                for f in r["frames"].as_array_mut().unwrap() {
+                    f.as_object_mut().unwrap().remove("intrinsics");
+                }
+                r["frames"][2]["image"] = json!({"data": BASE64.encode(vec![9u8; 40 * 30 * 3]), "format": "rgb8", "width": 40, "height": 30});
+            }),
+            400,
+            &["frames[2].intrinsics", "40x30", "48x36", "need their own intrinsics"],
+        ),
+        json_case("missing intrinsics", with(base(), |r| { r["frames"][1].as_object_mut().unwrap().remove("intrinsics"); }), 400, &["frames[1].intrinsics", "missing"]),
+        json_case("missing pose", with(base(), |r| { r["frames"][1].as_object_mut().unwrap().remove("c2w"); }), 400, &["frames[1].pose", "missing"]),
+        json_case("c2w and w2c both", with(base(), |r| r["frames"][0]["w2c"] = r["frames"][0]["c2w"].clone()), 400, &["frames[0].pose", "not both"]),
+        json_case("pose with 3 rows", with(base(), |r| { r["frames"][0]["c2w"].as_array_mut().unwrap().pop(); }), 400, &["frames[0].pose", "4 rows of 4 numbers"]),
+        json_case("non-orthonormal rotation", with(base(), |r| r["frames"][1]["c2w"][0][1] = json!(0.5)), 400, &["frames[1].pose", "rotation is not orthonormal"]),
+        json_case("reflection instead of rotation", with(base(), |r| {
+            r["frames"][1]["c2w"] = json!([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, -1, 0], [0, 0, 0, 1]]);
+        }), 400, &["frames[1].pose", "determinant"]),
+        json_case("pose last row", with(base(), |r| r["frames"][2]["c2w"][3][0] = json!(1.0)), 400, &["frames[2].pose[3]", "last row"]),
+        json_case("zero focal length", with(base(), |r| r["frames"][0]["intrinsics"]["fx"] = json!(0.0)), 400, &["frames[0].intrinsics.fx", "focal length must be positive"]),
+        json_case("negative focal length", with(base(), |r| r["frames"][2]["intrinsics"]["fy"] = json!(-100.0)), 400, &["frames[2].intrinsics.fy", "focal length must be positive"]),
+        json_case("principal point outside the image", with(base(), |r| r["frames"][1]["intrinsics"]["cx"] = json!(480.0)), 400, &["frames[1].intrinsics", "principal point", "outside the 48x36 image"]),
+        json_case("infinite number in JSON", Value::Null, 400, &["number out of range"]),
+        json_case("target index out of range", with(base(), |r| r["targets"] = json!([9])), 400, &["targets[0]", "frame 9 is out of range"]),
+        json_case("duplicated target", with(base(), |r| r["targets"] = json!([2, 2])), 400, &["targets[1]", "listed twice"]),
+        json_case("target name unknown", with(base(), |r| r["targets"] = json!(["nope"])), 400, &["targets[0]", "no frame is named 'nope'"]),
+        json_case("empty window", json!({"frames": []}), 400, &["frames", "no frames"]),
+        json_case("too many frames", {
+            let f = frames(48, 36, 7, 4);
+            request_json(&f)
+        }, 413, &["frames", "7 frames exceed the limit of 6"]),
+        json_case("too many pixels", {
+            let f = frames(160, 120, 3, 5);
+            request_json(&f)
+        }, 413, &["frames[0].image", "160x120 = 19200 pixels exceeds the limit of 12288"]),
+        json_case("too many targets", {
+            let f = frames(48, 36, 6, 6);
+            with(request_json(&f), |r| r["targets"] = json!([0, 1, 2, 3, 4]))
+        }, 413, &["targets", "5 targets exceed the limit of 4"]),
+        json_case("no source for any target", with(base(), |r| {
+            let first = r["frames"][0]["c2w"].clone();
+            for f in r["frames"].as_array_mut().unwrap() {
+                f["c2w"] = first.clone();
+            }
+        }), 400, &["frames", "no frame has a source"]),
+        json_case("target without a source", with(base(), |r| {
+            r["options"]["min_baseline_m"] = json!(100.0);
+            r["targets"] = json!([1]);
+        }), 400, &["targets[0]", "has no source"]),
+        json_case("proposal of the wrong size", with(base(), |r| {
+            r["targets"] = json!([2]);
+            r["proposals"] = json!([{"target": 2, "depth": {"data": f32_b64(&[1.0; 100]), "width": 10, "height": 10}}]);
+        }), 400, &["frames[2].proposals[0].depth", "is 10x10 but frame '002' is 48x36"]),
+        json_case("negative depth in a proposal", with(base(), |r| {
+            r["targets"] = json!([2]);
+            let mut d = vec![2.0f32; w * h];
+            d[w + 3] = -1.0;
+            r["proposals"] = json!([{"target": 2, "depth": {"data": f32_b64(&d), "width": w, "height": h}}]);
+        }), 400, &["frames[2].proposals[0].depth", "-1 at row 1, column 3 is not a finite depth >= 0"]),
+        json_case("confidence above 1", with(base(), |r| {
+            r["targets"] = json!([0]);
+            r["proposals"] = json!([{"target": 0, "depth": {"data": f32_b64(&vec![2.0; w * h]), "width": w, "height": h},
+                "confidence": {"data": BASE64.encode(encode_npy_map(&Grid::filled(w, h, 1.5f32))), "encoding": "npy"}}]);
+        }), 400, &["frames[0].proposals[0].confidence", "1.5", "not a confidence in [0, 1]"]),
+        json_case("proposal for a frame out of range", with(base(), |r| {
+            r["proposals"] = json!([{"target": 5, "depth": {"data": f32_b64(&vec![2.0; w * h]), "width": w, "height": h}}]);
+        }), 400, &["proposals[0].target", "frame 5 is out of range"]),
+        json_case("float32 map of the wrong length", with(base(), |r| {
+            r["proposals"] = json!([{"target": 1, "depth": {"data": f32_b64(&[2.0; 7]), "width": w, "height": h}}]);
+        }), 400, &["proposals[0].depth", "needs 6912 bytes, got 28"]),
+        json_case("PNG16 proposal without scale", with(base(), |r| {
+            r["proposals"] = json!([{"target": 1, "depth": {"data": BASE64.encode(b"x"), "encoding": "png16"}}]);
+        }), 400, &["proposals[0].depth.scale", "needs its scale"]),
+        json_case("flow of the wrong size", with(base(), |r| {
+            r["flows"] = json!([{"target": 2, "source": 0, "flow": {"data": BASE64.encode(encode_npy_flow(&Grid::filled(10, 10, [0.0f32; 2]))), "encoding": "npy"}}]);
+        }), 400, &["flows[0].flow", "flow is 10x10 but frame '002' is 48x36"]),
+        json_case("flow with NaN", with(base(), |r| {
+            r["targets"] = json!([2]);
+            let mut flow = vec![0.0f32; w * h * 2];
+            flow[0] = f32::NAN;
+            r["flows"] = json!([{"target": 2, "source": 0, "flow": {"data": f32_b64(&flow), "width": w, "height": h}}]);
+        }), 400, &["flow[002 -> 000]", "not finite"]),
+        json_case("flow from a frame to itself", with(base(), |r| {
+            r["flows"] = json!([{"target": 1, "source": 1, "flow": {"data": f32_b64(&[0.0; 2]), "width": 1, "height": 1}}]);
+        }), 400, &["flows[0]", "target and source are both frame 1"]),
+        json_case("unknown enum value", with(base(), |r| r["options"]["fusion"] = json!("magic")), 400, &["options.fusion", "unknown variant `magic`"]),
+        json_case("unknown map encoding", with(base(), |r| {
+            r["proposals"] = json!([{"target": 1, "depth": {"data": "", "encoding": "tiff"}}]);
+        }), 400, &["proposals[0].depth.encoding", "unknown variant `tiff`"]),
+        json_case("unknown field", with(base(), |r| r["frames"][0]["colour"] = json!(1)), 400, &["frames[0]", "unknown field `colour`"]),
+        json_case("negative sigma", with(base(), |r| r["options"]["sigma"] = json!(-1.0)), 400, &["options.sigma", "must be a finite number > 0"]),
+        json_case("onnx fusion without a model", with(base(), |r| r["options"]["fusion"] = json!("onnx")), 400, &["options.fusion", "no fusion model is loaded"]),
+        json_case("onnx flow without a model", with(base(), |r| r["flow"] = json!({"backend": "onnx"})), 400, &["options.flow_backend", "no flow model is loaded"]),
+        json_case("duplicate frame names", with(base(), |r| r["frames"][1]["name"] = json!("000")), 400, &["frames[1].name", "'000' is also the name of frames[0]"]),
+        json_case("bad base64", with(base(), |r| r["frames"][0]["image"]["data"] = json!("@@@not base64@@@")), 400, &["frames[0].image.data", "bad base64"]),
+        json_case("data and part both", with(base(), |r| r["frames"][0]["image"]["part"] = json!("x")), 400, &["frames[0].image", "not both"]),
+        Case {
+            name: "invalid JSON",
+            send: Send::Raw { content_type: "application/json", body: b"{\"frames\": [".to_vec() },
+            want: 400,
+            grpc: None,
+            says: &["body", "invalid JSON"],
+        },
+        Case {
+            name: "wrong content type",
+            send: Send::Raw { content_type: "text/plain", body: b"hello".to_vec() },
+            want: 415,
+            grpc: None,
+            says: &["expected application/json or multipart/form-data, got text/plain"],
+        },
+        Case {
+            name: "oversized body",
+            send: Send::Raw { content_type: "application/json", body: vec![b' '; (2 << 20) + 10] },
+            want: 413,
+            grpc: None,
+            says: &["body", "exceeds the limit of 2097152 bytes"],
+        },
+        Case {
+            name: "missing multipart part",
+            send: Send::Multipart(vec![("request", with(base(), |r| r["frames"][0]["image"] = json!({"part": "img0"})).to_string().into_bytes())]),
+            want: 400,
+            grpc: None,
+            says: &["frames[0].image.part", "no multipart part named 'img0'"],
+        },
+        Case {
+            name: "multipart without the request part",
+            send: Send::Multipart(vec![("img0", valid_png.clone())]),
+            want: 400,
+            grpc: None,
+            says: &["request", "missing multipart part 'request'"],
+        },
+        Case { name: "bad token", send: Send::Token(Some("wrong")), want: 401, grpc: None, says: &["wrong bearer token"] },
+        Case { name: "missing token", send: Send::Token(None), want: 401, grpc: None, says: &["missing bearer token"] },
+        Case { name: "format without target", send: Send::Query("?format=npy", base()), want: 400, grpc: None, says: &["query", "target and format go together"] },
+        Case { name: "unknown file format", send: Send::Query("?target=1&format=tiff", base()), want: 400, grpc: None, says: &["query", "format"] },
+        Case { name: "file of a frame that is not a target", send: Send::Query("?target=2&format=npy", with(base(), |r| r["targets"] = json!([0]))), want: 400, grpc: None, says: &["target", "frame 2 is not among the request's targets"] },
+        // gRPC: the same validation, and what only protobuf can carry.
+        grpc_case("gRPC: NaN in a pose", with_pb(base_pb(), |r| r.frames[0].pose.as_mut().unwrap().matrix[3] = f64::NAN), bad, &["frames[0].pose[0][3]", "NaN is not a finite number"]),
+        grpc_case("gRPC: infinite focal length", with_pb(base_pb(), |r| r.frames[1].intrinsics.as_mut().unwrap().fx = f64::INFINITY), bad, &["frames[1].intrinsics.fx", "inf is not a finite number"]),
+        grpc_case("gRPC: NaN sigma", with_pb(base_pb(), |r| r.options.as_mut().unwrap().sigma = Some(f64::NAN)), bad, &["options.sigma", "NaN"]),
+        grpc_case("gRPC: NaN baseline threshold", with_pb(base_pb(), |r| r.options.as_mut().unwrap().min_baseline_m = Some(f64::NAN)), bad, &["options.min_baseline_m", "NaN"]),
+        grpc_case("gRPC: pose of 15 numbers", with_pb(base_pb(), |r| { r.frames[2].pose.as_mut().unwrap().matrix.pop(); }), bad, &["frames[2].pose", "expected 16 numbers", "got 15"]),
+        grpc_case("gRPC: missing pose", with_pb(base_pb(), |r| r.frames[0].pose = None), bad, &["frames[0].pose", "missing"]),
+        grpc_case("gRPC: missing image", with_pb(base_pb(), |r| r.frames[1].image = None), bad, &["frames[1].image", "missing"]),
+        grpc_case("gRPC: unknown enum value", with_pb(base_pb(), |r| r.options.as_mut().unwrap().fusion = 42), bad, &["options.fusion", "unknown enum value 42"]),
+        grpc_case("gRPC: unknown pose convention", with_pb(base_pb(), |r| r.frames[0].pose.as_mut().unwrap().convention = 7), bad, &["frames[0].pose.convention", "unknown enum value 7"]),
+        grpc_case("gRPC: raw image without pixel format", with_pb(base_pb(), |r| {
+            r.frames[0].image = Some(pb::Image { kind: Some(pb::image::Kind::Raw(pb::RawImage { data: vec![0u8; 48 * 36].into(), width: 48, height: 36, format: 0 })) });
+        }), bad, &["frames[0].image.raw.format", "missing"]),
+        grpc_case("gRPC: target out of range", with_pb(base_pb(), |r| r.targets = vec![3]), bad, &["targets[0]", "frame 3 is out of range"]),
+        grpc_case("gRPC: empty window", pb::EstimateRequest::default(), bad, &["frames", "no frames"]),
+        grpc_case("gRPC: too many frames", {
+            let f = frames(48, 36, 7, 8);
+            request_pb(&f)
+        }, tonic::Code::OutOfRange, &["frames", "7 frames exceed the limit of 6"]),
+        grpc_case("gRPC: message over the decode limit", with_pb(base_pb(), |r| {
+            r.frames[0].image = Some(pb::Image { kind: Some(pb::image::Kind::Encoded(vec![0u8; (2 << 20) + 1].into())) });
+        }), tonic::Code::OutOfRange, &["message length too large"]),
+        Case { name: "gRPC: bad token", send: Send::GrpcToken(Some("wrong"), base_pb()), want: 0, grpc: Some(tonic::Code::Unauthenticated), says: &["wrong bearer token"] },
+        Case { name: "gRPC: missing token", send: Send::GrpcToken(None, base_pb()), want: 0, grpc: Some(tonic::Code::Unauthenticated), says: &["missing bearer token"] },
+    ]
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_bad_input_gets_its_code_and_a_message_naming_the_problem() {
+    let server = start_with(None, test_limits(), Some(TOKEN), true).await;
+    let mut grpc = server.grpc().await;
+    let cases = cases();
+    assert!(cases.len() >= 30, "{} cases", cases.len());
+    let mut names: Vec<&str> = cases.iter().map(|c| c.name).collect();
+    names.sort();
+    names.dedup();
+    assert_eq!(names.len(), cases.len(), "case names are distinct");
+    let mut table = Vec::new();
+    for case in cases {
+        let (code, message) = match case.send {
+            Send::Json(body) => {
+                let r = if body.is_null() {
+                    // JSON cannot say NaN; 1e999 overflows f64.
+                    let text = base().to_string().replacen("\"fx\":", "\"fx\":1e999,\"_\":", 1);
+                    server.post("/v1/estimate").header("content-type", "application/json").body(text).send().await.unwrap()
+                } else {
+                    server.post_json(&body).await
+                };
+                rest_error(r).await
+            }
+            Send::Raw { content_type, body } => rest_error(server.post("/v1/estimate").header("content-type", content_type).body(body).send().await.unwrap()).await,
+            Send::Multipart(parts) => {
+                let mut form = reqwest::multipart::Form::new();
+                for (name, bytes) in parts {
+                    form = form.part(name, reqwest::multipart::Part::bytes(bytes));
+                }
+                rest_error(server.post("/v1/estimate").multipart(form).send().await.unwrap()).await
+            }
+            Send::Token(token) => {
+                let r = server.http.post(format!("{}/v1/estimate", server.rest)).json(&base());
+                let r = match token {
+                    Some(t) => r.bearer_auth(t),
+                    None => r,
+                };
+                let r = r.send().await.unwrap();
+                assert_eq!(r.headers()["www-authenticate"], "Bearer");
+                rest_error(r).await
+            }
+            Send::Query(query, body) => rest_error(server.post(&format!("/v1/estimate{query}")).json(&body).send().await.unwrap()).await,
+            Send::Grpc(request) => {
+                let status = grpc.estimate(server.request(request)).await.expect_err(case.name);
+                (status.code() as u16, status.message().to_string())
+            }
+            Send::GrpcToken(token, request) => {
+                let mut r = tonic::Request::new(request);
+                if let Some(t) = token {
+                    r.metadata_mut().insert("authorization", format!("Bearer {t}").parse().unwrap());
+                }
+                let status = grpc.estimate(r).await.expect_err(case.name);
+                (status.code() as u16, status.message().to_string())
+            }
+        };
+        let want = case.grpc.map_or(case.want, |c| c as u16);
+        assert_eq!(code, want, "{}: got {code} {message}", case.name);
+        for s in case.says {
+            assert!(message.contains(s), "{}: message {message:?} should say {s:?}", case.name);
+        }
+        // The server is fine: a good request right after.
+        let good = server.post_json(&base()).await;
+        assert_eq!(good.status(), 200, "good request after {}", case.name);
+        table.push(format!("| {} | {} | {} |", case.name, case.grpc.map_or(format!("HTTP {want}"), |c| format!("{c:?}")), message.replace('|', "/")));
+    }
+    let good = grpc.estimate(server.request(base_pb())).await;
+    assert!(good.is_ok(), "{good:?}");
+    // Metrics saw no 5xx.
+    let metrics = server.http.get(format!("{}/metrics", server.rest)).send().await.unwrap().text().await.unwrap();
+    // (/readyz answers 503 while warming up, by design.)
+    assert!(!metrics.lines().any(|l| l.starts_with("flowdepth_requests_total") && l.contains("status=\"5") && !l.contains("/readyz")), "{metrics}");
+    assert!(!metrics.contains("status=\"internal\""), "{metrics}");
+    println!("| case | code | message |\n|---|---|---|\n{}", table.join("\n"));
+    server.stop().await;
+}
+
+/// The status and the JSON error message of a REST error response (which must be a 4xx
+/// with the documented body).
+async fn rest_error(r: reqwest::Response) -> (u16, String) {
+    let status = r.status().as_u16();
+    let text = r.text().await.unwrap();
+    let body: Value = serde_json::from_str(&text).unwrap_or_else(|_| panic!("JSON error body, got {status} {text}"));
+    let message = body["error"]["message"].as_str().unwrap_or_else(|| panic!("error.message in {text}")).to_string();
+    assert!(body["error"]["code"].is_string(), "{text}");
+    (status, message)
+}

@@ -1,0 +1,325 @@
+//! The service's protections and plumbing: readiness and gRPC health until warm-up, panic
+//! isolation, overload (429 / RESOURCE_EXHAUSTED with Retry-After), deadlines (server and
+//! gRPC client), metrics, OpenAPI against the served routes, Swagger UI, Info,
+//! reflection, split ports.
+
+mod api_support;
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use api_support::*;
+use flowdepth::api::pb;
+use flowdepth::flow::builtin::{BuiltinFlow, Preset};
+use flowdepth::flow::{FlowEstimator, PosePrior};
+use flowdepth::grid::{FlowField, RgbImage};
+use serde_json::{Value, json};
+
+/// The built-in flow with test behaviour: panics on 40-pixel-wide images, sleeps
+/// `delay`, and waits for `gate` to open.
+struct TestFlow {
+    inner: BuiltinFlow,
+    delay: Duration,
+    gate: Arc<AtomicBool>,
+}
+
+impl FlowEstimator for TestFlow {
+    fn name(&self) -> &str {
+        "test"
+    }
+
+    fn estimate(&self, target: &RgbImage, source: &RgbImage, prior: Option<&PosePrior>) -> flowdepth::Result<FlowField> {
+        while !self.gate.load(Ordering::SeqCst) {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        if target.width == 40 {
+            panic!("test flow: 40-pixel images are cursed");
+        }
+        std::thread::sleep(self.delay);
+        self.inner.estimate(target, source, prior)
+    }
+}
+
+fn test_flow(delay_ms: u64, open: bool) -> (Box<dyn FlowEstimator>, Arc<AtomicBool>) {
+    let gate = Arc::new(AtomicBool::new(open));
+    (Box::new(TestFlow { inner: BuiltinFlow::new(Preset::Fast), delay: Duration::from_millis(delay_ms), gate: gate.clone() }), gate)
+}
+
+fn small() -> Value {
+    let mut r = request_json(&frames(48, 36, 3, 1));
+    r["options"]["refine"] = json!(false);
+    r["targets"] = json!([2]);
+    r
+}
+
+async fn health(server: &TestServer, service: &str) -> i32 {
+    let channel = tonic::transport::Endpoint::from_shared(server.grpc.clone()).unwrap().connect().await.unwrap();
+    let mut client = tonic_health::pb::health_client::HealthClient::new(channel);
+    client.check(tonic_health::pb::HealthCheckRequest { service: service.into() }).await.unwrap().into_inner().status
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn not_ready_until_warm_up_then_serving() {
+    let (flow, gate) = test_flow(0, false);
+    let server = start_with(Some(flow), test_limits(), None, false).await;
+    let r = server.http.get(format!("{}/readyz", server.rest)).send().await.unwrap();
+    assert_eq!(r.status(), 503);
+    assert_eq!(r.json::<Value>().await.unwrap()["status"], "warming_up");
+    assert_eq!(server.http.get(format!("{}/healthz", server.rest)).send().await.unwrap().status(), 200);
+    let not_serving = tonic_health::pb::health_check_response::ServingStatus::NotServing as i32;
+    assert_eq!(health(&server, "").await, not_serving);
+    assert_eq!(health(&server, "flowdepth.v1.DepthService").await, not_serving);
+    let r = server.post_json(&small()).await;
+    assert_eq!(r.status(), 503);
+    let e = server.grpc().await.estimate(request_pb(&frames(48, 36, 3, 1))).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::Unavailable);
+    gate.store(true, Ordering::SeqCst);
+    server.wait_ready().await;
+    let serving = tonic_health::pb::health_check_response::ServingStatus::Serving as i32;
+    assert_eq!(health(&server, "").await, serving);
+    assert_eq!(health(&server, "flowdepth.v1.DepthService").await, serving);
+    assert_eq!(server.post_json(&small()).await.status(), 200);
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_panic_fails_only_its_own_request() {
+    let (flow, _) = test_flow(0, true);
+    let server = start_with(Some(flow), test_limits(), None, true).await;
+    let mut cursed = request_json(&frames(40, 30, 3, 2));
+    cursed["targets"] = json!([2]);
+    let r = server.post_json(&cursed).await;
+    assert_eq!(r.status(), 500);
+    let body: Value = r.json().await.unwrap();
+    assert_eq!(body["error"]["code"], "internal");
+    assert!(body["error"]["message"].as_str().unwrap().contains("cursed"), "{body}");
+    let e = server.grpc().await.estimate(request_pb(&frames(40, 30, 3, 2))).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::Internal);
+    // Both workers still serve.
+    for _ in 0..4 {
+        assert_eq!(server.post_json(&small()).await.status(), 200);
+    }
+    let metrics = server.http.get(format!("{}/metrics", server.rest)).send().await.unwrap().text().await.unwrap();
+    assert!(metrics.contains("flowdepth_panics_total 2"), "{metrics}");
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn overload_is_a_fast_429_with_retry_after() {
+    let (flow, _) = test_flow(400, true);
+    let limits = flowdepth::api::Limits { workers: 1, queue: 1, ..test_limits() };
+    let server = Arc::new(start_with(Some(flow), limits, None, true).await);
+    let mut tasks = Vec::new();
+    for i in 0..6 {
+        let s = server.clone();
+        tasks.push(tokio::spawn(async move {
+            tokio::time::sleep(Duration::from_millis(i * 20)).await;
+            let t = Instant::now();
+            let r = s.post_json(&small()).await;
+            (r.status().as_u16(), r.headers().get("retry-after").map(|v| v.to_str().unwrap().to_string()), t.elapsed())
+        }));
+    }
+    let mut ok = 0;
+    let mut rejected = 0;
+    for t in tasks {
+        let (status, retry, took) = t.await.unwrap();
+        match status {
+            200 => ok += 1,
+            429 => {
+                rejected += 1;
+                assert!(retry.unwrap().parse::<u64>().unwrap() >= 1);
+                assert!(took < Duration::from_millis(300), "429 took {took:?}");
+            }
+            other => panic!("unexpected {other}"),
+        }
+    }
+    assert!(ok >= 2 && rejected >= 2, "ok {ok}, 429 {rejected}");
+    // gRPC says RESOURCE_EXHAUSTED with retry-after metadata.
+    let mut grpc = server.grpc().await;
+    let mut calls = Vec::new();
+    for _ in 0..4 {
+        let mut g = grpc.clone();
+        calls.push(tokio::spawn(async move { g.estimate(request_pb(&frames(48, 36, 3, 1))).await }));
+    }
+    let mut exhausted = 0;
+    for c in calls {
+        if let Err(s) = c.await.unwrap() {
+            assert_eq!(s.code(), tonic::Code::ResourceExhausted, "{s:?}");
+            assert!(s.metadata().get("retry-after").is_some());
+            exhausted += 1;
+        }
+    }
+    assert!(exhausted >= 1);
+    let _ = grpc.info(pb::InfoRequest {}).await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn deadlines_give_504_and_deadline_exceeded() {
+    let (flow, _) = test_flow(700, true);
+    let limits = flowdepth::api::Limits { deadline: Duration::from_millis(300), ..test_limits() };
+    // (The flow takes 700 ms: both deadlines pass first.)
+    let server = start_with(Some(flow), limits, None, true).await;
+    let t = Instant::now();
+    let r = server.post_json(&small()).await;
+    assert_eq!(r.status(), 504);
+    assert!(t.elapsed() < Duration::from_millis(650), "{:?}", t.elapsed());
+    let body: Value = r.json().await.unwrap();
+    assert_eq!(body["error"]["code"], "deadline_exceeded");
+    // The client's shorter deadline (its grpc-timeout header) wins on the server, which
+    // answers a little before it so that the client sees DEADLINE_EXCEEDED.
+    let mut grpc = server.grpc().await;
+    let mut request = tonic::Request::new(request_pb(&frames(48, 36, 3, 1)));
+    request.set_timeout(Duration::from_millis(250));
+    let t = Instant::now();
+    let e = grpc.estimate(request).await.unwrap_err();
+    // (Under load tonic's own client timer can win the race: then it says Cancelled.)
+    assert!(matches!(e.code(), tonic::Code::DeadlineExceeded | tonic::Code::Cancelled), "{e:?}");
+    assert!(t.elapsed() < Duration::from_millis(450), "{:?}", t.elapsed());
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let metrics = server.http.get(format!("{}/metrics", server.rest)).send().await.unwrap().text().await.unwrap();
+    assert!(
+        metrics.contains(r#"flowdepth_requests_total{route="/flowdepth.v1.DepthService/Estimate",status="deadline_exceeded"} 1"#),
+        "{metrics}"
+    );
+    // ... at the client's 250 ms (less a margin), not at its own 300 ms.
+    assert!(
+        metrics.contains(r#"flowdepth_request_duration_seconds_bucket{route="/flowdepth.v1.DepthService/Estimate",le="0.25"} 1"#),
+        "{metrics}"
+    );
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn metrics_openapi_docs_info_and_reflection() {
+    let server = start_with(None, test_limits(), Some(TOKEN), true).await;
+    assert_eq!(server.post_json(&small()).await.status(), 200);
+    let mut grpc = server.grpc().await;
+    grpc.estimate(server.request(request_pb(&frames(48, 36, 3, 1)))).await.unwrap();
+    assert_eq!(grpc.info(pb::InfoRequest {}).await.unwrap_err().code(), tonic::Code::Unauthenticated);
+
+    // Info agrees over both APIs.
+    let info: Value = server.http.get(format!("{}/v1/info", server.rest)).bearer_auth(TOKEN).send().await.unwrap().json().await.unwrap();
+    let g = grpc.info(server.request(pb::InfoRequest {})).await.unwrap().into_inner();
+    assert_eq!(info["version"], g.version);
+    assert_eq!(info["limits"]["max_frames"], 6);
+    assert_eq!(g.limits.unwrap().max_pixels_per_frame, 128 * 96);
+    assert_eq!(info["auth_required"], true);
+    assert_eq!(info["default_fusion"], "classical");
+    assert_eq!(server.http.get(format!("{}/v1/info", server.rest)).send().await.unwrap().status(), 401);
+
+    // Metrics: requests by route and status, every stage histogram.
+    let metrics = server.http.get(format!("{}/metrics", server.rest)).send().await.unwrap().text().await.unwrap();
+    assert!(metrics.contains(r#"flowdepth_requests_total{route="/v1/estimate",status="200"} 1"#), "{metrics}");
+    assert!(metrics.contains(r#"flowdepth_requests_total{route="/flowdepth.v1.DepthService/Estimate",status="ok"} 1"#), "{metrics}");
+    assert!(metrics.contains(r#"flowdepth_requests_total{route="/flowdepth.v1.DepthService/Info",status="unauthenticated"} 1"#), "{metrics}");
+    for stage in ["queue", "decode", "flow", "refine", "proposal", "fusion", "encode"] {
+        let count = metrics
+            .lines()
+            .find(|l| l.starts_with(&format!("flowdepth_stage_seconds_count{{stage=\"{stage}\"}}")))
+            .unwrap_or_else(|| panic!("no {stage} histogram"));
+        let n: f64 = count.rsplit(' ').next().unwrap().parse().unwrap();
+        assert!(n >= 2.0, "{count}");
+    }
+
+    // OpenAPI: every documented path answers (not 404/405) with its method, and the
+    // documented set is exactly the API's routes.
+    let openapi: Value = server.http.get(format!("{}/openapi.json", server.rest)).send().await.unwrap().json().await.unwrap();
+    let paths = openapi["paths"].as_object().unwrap();
+    let mut documented: Vec<&str> = paths.keys().map(String::as_str).collect();
+    documented.sort();
+    assert_eq!(documented, ["/healthz", "/metrics", "/readyz", "/v1/estimate", "/v1/info"]);
+    for (path, item) in paths {
+        for method in item.as_object().unwrap().keys() {
+            let m = reqwest::Method::from_bytes(method.to_uppercase().as_bytes()).unwrap();
+            let r = server.http.request(m.clone(), format!("{}{path}", server.rest)).bearer_auth(TOKEN).json(&small()).send().await.unwrap();
+            assert!(![404, 405].contains(&r.status().as_u16()), "{m} {path} -> {}", r.status());
+            // A method the document does not list is not served.
+            let other = if m == reqwest::Method::GET { reqwest::Method::DELETE } else { reqwest::Method::GET };
+            let r = server.http.request(other.clone(), format!("{}{path}", server.rest)).send().await.unwrap();
+            assert_eq!(r.status(), 405, "{other} {path}");
+        }
+    }
+    assert_eq!(server.http.get(format!("{}/v1/nothing", server.rest)).send().await.unwrap().status(), 404);
+    assert!(openapi["components"]["schemas"]["EstimateRequestJson"].is_object());
+    assert!(openapi["components"]["securitySchemes"]["bearer"].is_object());
+
+    // Swagger UI, from the vendored assets.
+    let docs = server.http.get(format!("{}/docs/", server.rest)).send().await.unwrap();
+    assert_eq!(docs.status(), 200);
+    assert!(docs.text().await.unwrap().contains("swagger"), "Swagger UI page");
+    let js = server.http.get(format!("{}/docs/swagger-ui-bundle.js", server.rest)).send().await.unwrap();
+    assert_eq!(js.status(), 200);
+
+    // Reflection lists the service.
+    let channel = tonic::transport::Endpoint::from_shared(server.grpc.clone()).unwrap().connect().await.unwrap();
+    let mut reflection = tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient::new(channel);
+    let request = tonic_reflection::pb::v1::ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(tonic_reflection::pb::v1::server_reflection_request::MessageRequest::ListServices(String::new())),
+    };
+    let mut stream = reflection.server_reflection_info(tokio_stream::iter(vec![request])).await.unwrap().into_inner();
+    let reply = stream.message().await.unwrap().unwrap();
+    let listed = format!("{:?}", reply.message_response);
+    assert!(listed.contains("flowdepth.v1.DepthService"), "{listed}");
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn rest_and_grpc_on_split_ports() {
+    use flowdepth::api::config::FlowBackend;
+    use flowdepth::api::server::{Server, ServerConfig};
+    use flowdepth::api::service::Engine;
+    let engine = Engine::new(Box::new(BuiltinFlow::new(Preset::Fast)), FlowBackend::Builtin, Preset::Fast, flowdepth::fusion::Fusions::new(None), test_limits(), vec![]);
+    let config = ServerConfig {
+        listen: "127.0.0.1:0".parse().unwrap(),
+        grpc_listen: Some("127.0.0.1:0".parse().unwrap()),
+        auth_token: None,
+        drain_timeout: Duration::from_secs(5),
+    };
+    let server = Server::start(engine, config).await.unwrap();
+    assert_ne!(server.rest_addr, server.grpc_addr);
+    let t = TestServer { rest: format!("http://{}", server.rest_addr), grpc: format!("http://{}", server.grpc_addr), server: Some(server), http: reqwest::Client::new(), token: None };
+    t.wait_ready().await;
+    assert_eq!(t.post_json(&small()).await.status(), 200);
+    let mut grpc = t.grpc().await;
+    assert!(grpc.info(pb::InfoRequest {}).await.is_ok());
+    // gRPC is not on the REST port.
+    let channel = tonic::transport::Endpoint::from_shared(t.rest.clone()).unwrap().connect().await.unwrap();
+    let mut wrong = pb::depth_service_client::DepthServiceClient::new(channel);
+    assert!(wrong.info(pb::InfoRequest {}).await.is_err());
+    t.stop().await;
+}
+
+/// Every `flowdepth serve` flag is also an environment variable `FLOWDEPTH_*`, and the
+/// environment is read (here: FLOWDEPTH_QUEUE and FLOWDEPTH_MAX_FRAMES).
+#[test]
+fn every_serve_flag_is_also_an_env_var() {
+    use clap::{CommandFactory, Parser};
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        serve: flowdepth::api::ServeArgs,
+    }
+    let command = Cli::command();
+    let mut flags = 0;
+    for arg in command.get_arguments() {
+        let Some(long) = arg.get_long() else { continue };
+        flags += 1;
+        let env = arg.get_env().unwrap_or_else(|| panic!("--{long} has no env var"));
+        let env = env.to_str().unwrap();
+        assert!(env.starts_with("FLOWDEPTH_"), "--{long}: {env}");
+        assert_eq!(env, format!("FLOWDEPTH_{}", long.to_uppercase().replace('-', "_")), "--{long}");
+    }
+    assert!(flags >= 15, "{flags} flags");
+    // SAFETY: this test's process reads no other env var concurrently that these affect.
+    unsafe {
+        std::env::set_var("FLOWDEPTH_QUEUE", "3");
+        std::env::set_var("FLOWDEPTH_MAX_FRAMES", "5");
+    }
+    let cli = Cli::try_parse_from(["serve"]).unwrap();
+    let limits = cli.serve.limits();
+    assert_eq!((limits.queue, limits.max_frames), (3, 5));
+    let cli = Cli::try_parse_from(["serve", "--queue", "4"]).unwrap();
+    assert_eq!(cli.serve.limits().queue, 4, "a flag beats the env var");
+}
