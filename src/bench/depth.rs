@@ -11,7 +11,8 @@
 //!    on KITTI 2015 000046;
 //! 2. KITTI odometry refinement from 1 deg / 5 deg perturbed poses: median errors
 //!    <= 0.1 deg rotation and <= 1 deg translation direction over >= 20 pairs;
-//! 3. 7-Scenes: the median over pairs of the per-pair median relative depth error
+//! 3. 7-Scenes: the median over pairs of the per-pair median relative depth error (a GT
+//!    pixel without proposal depth counting as an error of 1)
 //!    <= 0.055 and <= 0.8 x that of OpenCV DIS MEDIUM flow computed in the same run.
 
 use std::fmt::Write as _;
@@ -120,22 +121,33 @@ pub fn refine_from_perturbed(
     Ok(RefineScore { pairs: errors.len(), errors })
 }
 
-/// Median relative depth error of a proposal over pixels with ground truth and a valid
-/// proposal, and the fraction of ground-truth pixels that have one.
+/// Median relative depth error of a proposal over the pixels with ground truth (below
+/// `max_depth_m`), a pixel without proposal depth counting as an error of 1 (depth 0: a
+/// flow that fails on most of the image must not score on the few pixels it gets), and
+/// the fraction of those pixels that have a proposal.
 pub fn median_relative_error(proposal: &Proposal, gt: &ScalarMap, max_depth_m: f64) -> (f64, f64) {
     let rel: Vec<f64> = (0..gt.len())
-        .filter(|&i| gt.data[i] > 0.0 && (gt.data[i] as f64) < max_depth_m && proposal.depth.data[i] > 0.0)
-        .map(|i| ((proposal.depth.data[i] - gt.data[i]) / gt.data[i]).abs() as f64)
+        .filter(|&i| gt.data[i] > 0.0 && (gt.data[i] as f64) < max_depth_m)
+        .map(|i| if proposal.depth.data[i] > 0.0 { ((proposal.depth.data[i] - gt.data[i]) / gt.data[i]).abs() as f64 } else { 1.0 })
         .collect();
-    let gt_pixels = gt.data.iter().filter(|&&d| d > 0.0).count();
-    (median(&rel), rel.len() as f64 / gt_pixels.max(1) as f64)
+    let covered = (0..gt.len()).filter(|&i| gt.data[i] > 0.0 && (gt.data[i] as f64) < max_depth_m && proposal.depth.data[i] > 0.0).count();
+    (median(&rel), covered as f64 / rel.len().max(1) as f64)
 }
 
-/// The (target, source) pairs of a video evaluation: every `step`-th frame a target, its
-/// sources chosen at `threshold_m` among the loaded frames.
-pub fn video_pairs(sequence: &Sequence, step: usize, threshold_m: f64) -> Vec<(usize, usize)> {
+/// The (target, source) pairs of a video evaluation: every `step`-th frame of `targets` a
+/// target, its sources chosen at `threshold_m` among all the frames of the sequence (a
+/// target near the start of the range may take a source before it).
+pub fn video_pairs(sequence: &Sequence, targets: std::ops::Range<usize>, step: usize, threshold_m: f64) -> Vec<(usize, usize)> {
     let centres: Vec<_> = sequence.frames.iter().map(|f| centre(&f.c2w)).collect();
-    (0..centres.len()).step_by(step).flat_map(|t| select_sources(&centres, t, threshold_m).frames().map(move |s| (t, s))).collect()
+    targets.step_by(step).flat_map(|t| select_sources(&centres, t, threshold_m).frames().map(move |s| (t, s))).collect()
+}
+
+/// The frames `pairs` use, and the pairs renumbered into them.
+fn used_frames(sequence: &Sequence, pairs: &[(usize, usize)]) -> (Sequence, Vec<(usize, usize)>) {
+    let used: std::collections::BTreeSet<usize> = pairs.iter().flat_map(|&(t, s)| [t, s]).collect();
+    let at: std::collections::BTreeMap<usize, usize> = used.iter().enumerate().map(|(i, &f)| (f, i)).collect();
+    let subset = Sequence { frames: used.iter().map(|&f| sequence.frames[f].clone()).collect(), ..sequence.clone() };
+    (subset, pairs.iter().map(|&(t, s)| (at[&t], at[&s])).collect())
 }
 
 /// Per pair of a video: median relative error and coverage of the proposal from the
@@ -266,9 +278,9 @@ pub fn run_with(data_root: &Path, flow: &dyn FlowEstimator, threads: usize, opti
     );
     criteria.push(refine_criterion(&r));
     let root = data_root.join("seven_scenes/redkitchen");
-    let sequence = seven_scenes::load(&root, 200..300)?;
+    let all = seven_scenes::load_all(&root)?;
+    let (sequence, pairs) = used_frames(&all, &video_pairs(&all, 200..300.min(all.frames.len()), 5, all.scene.min_baseline_m()));
     let frames = sequence.frames.iter().map(|f| f.load()).collect::<Result<Vec<_>>>()?;
-    let pairs = video_pairs(&sequence, 5, sequence.scene.min_baseline_m());
     let ours: Vec<FlowField> = pairs
         .iter()
         .map(|&(t, s)| {
@@ -281,7 +293,7 @@ pub fn run_with(data_root: &Path, flow: &dyn FlowEstimator, threads: usize, opti
     let (ours_err, ours_cov) = summary(&ours_pairs);
     let _ = writeln!(
         out,
-        "\n## 7-Scenes redkitchen 200-299 (every 5th frame a target, sources at T = 0.12 m, GT poses)\n\n\
+        "\n## 7-Scenes redkitchen 200-299 (every 5th frame a target, sources at T = 0.12 m among all frames, GT poses)\n\n\
          | flow | pairs | median over pairs of the median relative depth error | median coverage |\n|---|---|---|---|\n\
          | built-in `{}` (with pose prior) | {} | {ours_err:.4} | {:.1}% |",
         flow.name(),
@@ -308,8 +320,8 @@ pub fn run_with(data_root: &Path, flow: &dyn FlowEstimator, threads: usize, opti
         let _ = writeln!(
             out,
             "\n### 7-Scenes pairs (frame numbers in the sequence)\n\n\
-             | target | source | rotation | baseline | built-in median rel. error | DIS MEDIUM | built-in / DIS | median \\|built-in - DIS\\| flow |\n\
-             |---|---|---|---|---|---|---|---|"
+             | target | source | rotation | baseline | built-in median rel. error | DIS MEDIUM | built-in / DIS | coverage built-in / DIS | median \\|built-in - DIS\\| flow |\n\
+             |---|---|---|---|---|---|---|---|---|"
         );
         for (i, &(t, s)) in pairs.iter().enumerate() {
             let t_ts = relative_pose(&frames[t].c2w, &frames[s].c2w);
@@ -317,12 +329,16 @@ pub fn run_with(data_root: &Path, flow: &dyn FlowEstimator, threads: usize, opti
             let rot = rotation_error_deg(&t_ts, &crate::camera::Pose::identity());
             let base = t_ts.translation.vector.norm();
             let o = ours_pairs[i].0;
-            let (d, diff) = match &dis {
-                Some((_, dp, flows)) => (format!("{:.4}", dp[i].0), format!("{:.2} px", median_flow_difference(&ours[i], &flows[i]))),
-                None => ("-".into(), "-".into()),
+            let (d, cov, diff) = match &dis {
+                Some((_, dp, flows)) => (
+                    format!("{:.4}", dp[i].0),
+                    format!("{:.1}% / {:.1}%", 100.0 * ours_pairs[i].1, 100.0 * dp[i].1),
+                    format!("{:.2} px", median_flow_difference(&ours[i], &flows[i])),
+                ),
+                None => ("-".into(), format!("{:.1}% / -", 100.0 * ours_pairs[i].1), "-".into()),
             };
             let ratio = dis.as_ref().map_or("-".into(), |(_, dp, _)| format!("{:.3}", o / dp[i].0));
-            let _ = writeln!(out, "| {name_t} | {name_s} | {rot:.1} deg | {base:.3} m | {o:.4} | {d} | {ratio} | {diff} |");
+            let _ = writeln!(out, "| {name_t} | {name_s} | {rot:.1} deg | {base:.3} m | {o:.4} | {d} | {ratio} | {cov} | {diff} |");
         }
     }
     criteria.extend(video_criteria(ours_err, dis.as_ref().map(|d| d.0)));
