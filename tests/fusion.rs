@@ -121,6 +121,63 @@ fn onnx_fusion_follows_the_tensor_contract() {
     assert!(e.contains("at most 4"), "{e}");
 }
 
+/// A model with the optional third input `log_s` (sidecar `inputs.log_s`) gets ln s, the
+/// scale the proposal channels are relative to: its log_depth is slot 0's ln d - ln s plus
+/// ln s, and flowdepth multiplies by s, so D = s x exp(bilinear(block mean of ln d)) (it
+/// would be exp(...) alone if ln s did not arrive), with s the median of the confident slot
+/// depths (here slot 0's: slot 1's confidence is below 0.5).
+#[test]
+fn onnx_fusion_feeds_ln_s_to_models_that_take_it() {
+    let net = OnnxFusion::load(&test_model("fusion_log_s"), &OnnxFusionOptions::default()).unwrap();
+    assert_eq!(net.config().inputs.log_s.as_deref(), Some("log_s"));
+    let (w, h) = (21, 13);
+    let image = Grid::filled(w, h, [10u8, 20, 30]);
+    let depth: Vec<f32> = (0..w * h).map(|i| 1.5 * 2f32.powf((i % w) as f32 / 6.0)).collect();
+    let slot0 = Proposal { depth: Grid::from_vec(w, h, depth.clone()).unwrap(), confidence: Grid::filled(w, h, 0.9) };
+    let slot1 = Proposal { depth: Grid::filled(w, h, 50.0), confidence: Grid::filled(w, h, 0.3) };
+    let slots = [slot0, slot1];
+    let s = flowdepth::fusion::onnx::proposal_scale(&slots).unwrap();
+    assert!(s > 2.0, "the test needs s far from 1, got {s}");
+    let fused = net.fuse(&image, &slots).unwrap();
+    let (rw, rh) = (w.div_ceil(2), h.div_ceil(2));
+    let mut reduced = vec![0f32; rw * rh];
+    let mut count = vec![0f32; rw * rh];
+    for r in 0..h {
+        for c in 0..w {
+            reduced[(r / 2) * rw + c / 2] += depth[r * w + c].ln();
+            count[(r / 2) * rw + c / 2] += 1.0;
+        }
+    }
+    let reduced: Vec<f32> = reduced.iter().zip(&count).map(|(v, n)| v / n).collect();
+    let expected = flowdepth::grid::resize_bilinear(&reduced, rw, rh, w, h);
+    for i in 0..w * h {
+        let want = s * expected[i].exp();
+        assert!((fused.depth.data[i] - want).abs() <= 1e-4 * want, "pixel {i}: {} vs {want} (s = {s})", fused.depth.data[i]);
+    }
+    // Without proposals s = 1 and ln s = 0: depth 1.
+    assert!(net.fuse(&image, &[]).unwrap().depth.data.iter().all(|&d| (d - 1.0).abs() < 1e-6));
+}
+
+#[test]
+fn sidecar_and_model_must_agree_on_the_log_s_input() {
+    let tmp = tempfile::tempdir().unwrap();
+    // A two-input model whose sidecar names a log_s input.
+    let model = tmp.path().join("two.onnx");
+    std::fs::copy(test_model("fusion_slot0"), &model).unwrap();
+    let mut config: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(test_model("fusion_slot0").with_extension("json")).unwrap()).unwrap();
+    config["inputs"]["log_s"] = "log_s".into();
+    std::fs::write(model.with_extension("json"), config.to_string()).unwrap();
+    let e = OnnxFusion::load(&model, &OnnxFusionOptions::default()).unwrap_err().to_string();
+    assert!(e.contains("fusion model does not match its sidecar: no input `log_s`"), "{e}");
+    // A three-input model whose sidecar does not name it.
+    let model = tmp.path().join("three.onnx");
+    std::fs::copy(test_model("fusion_log_s"), &model).unwrap();
+    config["inputs"].as_object_mut().unwrap().remove("log_s");
+    std::fs::write(model.with_extension("json"), config.to_string()).unwrap();
+    let e = OnnxFusion::load(&model, &OnnxFusionOptions::default()).unwrap_err().to_string();
+    assert!(e.contains("expected 2 inputs"), "{e}");
+}
+
 #[test]
 fn fusion_model_errors_are_clear_at_start_up() {
     let tmp = tempfile::tempdir().unwrap();

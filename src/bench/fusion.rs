@@ -12,8 +12,9 @@
 //! - network with refinement + an external proposal: a **simulated** external depth (the
 //!   ground truth scaled by a random 0.85-1.15, box-blurred, with 5% multiplicative noise
 //!   and 20% of it cut out in rectangles; no confidence map, so the default 0.5);
-//! - network on RGB alone (the paper's "RGB frames only" row; up to scale, so read its
-//!   median-scaled column).
+//! - network on RGB alone (the paper's "RGB frames only" row): no proposal, so s = 1 and
+//!   the metric columns show how well the network learnt the scene's scale from its
+//!   appearance (read the median-scaled columns for depth up to scale).
 //!
 //! Also the mean abs_rel of the network's pixels by decile of its fused confidence.
 

@@ -8,6 +8,9 @@
 //! - input `rgb`: 1 x 3 x H x W, R/255, G/255, B/255 (padding replicates the edge);
 //! - input `proposals`: 1 x 2N x H x W, per slot k: channel 2k = ln(d_k) - ln(s), channel
 //!   2k+1 = c_k, both 0 where the slot has no depth (and in the padding);
+//! - optional input `log_s` (sidecar `inputs.log_s`, absent in older models): 1 x 1, ln(s)
+//!   itself (0 without any proposal), so that the network can judge (and correct) the
+//!   absolute scale of the proposals, which the relative channels above do not carry;
 //! - output `log_depth`: 1 x 1 x H x W, ln(D) - ln(s);
 //! - output `log_scale`: 1 x 1 x H x W, ln(b) of a Laplace distribution of ln(D).
 //!
@@ -57,6 +60,10 @@ pub struct FusionModelConfig {
 pub struct FusionInputs {
     pub rgb: String,
     pub proposals: String,
+    /// Name of the 1 x 1 input holding ln(s); `None` (older models): the model takes only
+    /// the two inputs above.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub log_s: Option<String>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -122,13 +129,14 @@ impl OnnxFusion {
 fn check_model(session: &ort::session::Session, config: &FusionModelConfig) -> std::result::Result<(), String> {
     let inputs: Vec<&str> = session.inputs().iter().map(|i| i.name()).collect();
     let outputs: Vec<&str> = session.outputs().iter().map(|o| o.name()).collect();
-    for name in [&config.inputs.rgb, &config.inputs.proposals] {
+    let expected: Vec<&String> = [&config.inputs.rgb, &config.inputs.proposals].into_iter().chain(config.inputs.log_s.as_ref()).collect();
+    for name in &expected {
         if !inputs.contains(&name.as_str()) {
             return Err(format!("no input `{name}` (the model has {inputs:?})"));
         }
     }
-    if inputs.len() != 2 {
-        return Err(format!("expected 2 inputs, the model has {inputs:?}"));
+    if inputs.len() != expected.len() {
+        return Err(format!("expected {} inputs {expected:?} (sidecar `inputs`), the model has {inputs:?}", expected.len()));
     }
     for name in [&config.outputs.log_depth, &config.outputs.log_scale] {
         if !outputs.contains(&name.as_str()) {
@@ -257,10 +265,14 @@ impl Fusion for OnnxFusion {
         let model_err = |what: &str, e: &dyn std::fmt::Display| Error::Internal(format!("fusion model {}: {what}: {e}", self.model.display()));
         let rgb = Tensor::from_array(([1, 3, l.ph, l.pw], rgb)).map_err(|e| model_err("input", &e))?;
         let props = Tensor::from_array(([1, 2 * SLOTS, l.ph, l.pw], proposals)).map_err(|e| model_err("input", &e))?;
-        let inputs = vec![
+        let mut inputs = vec![
             (Cow::from(self.config.inputs.rgb.as_str()), SessionInputValue::from(rgb)),
             (Cow::from(self.config.inputs.proposals.as_str()), SessionInputValue::from(props)),
         ];
+        if let Some(name) = &self.config.inputs.log_s {
+            let log_s = Tensor::from_array(([1usize, 1], vec![s.ln()])).map_err(|e| model_err("input", &e))?;
+            inputs.push((Cow::from(name.as_str()), SessionInputValue::from(log_s)));
+        }
         let (log_depth, log_scale) = {
             let mut session = self.pool.checkout();
             let outputs = session.run(inputs).map_err(|e| model_err("run", &e))?;
@@ -294,7 +306,7 @@ mod tests {
             downsample,
             pad_multiple: 4,
             confidence_tau: 0.1,
-            inputs: FusionInputs { rgb: "rgb".into(), proposals: "proposals".into() },
+            inputs: FusionInputs { rgb: "rgb".into(), proposals: "proposals".into(), log_s: None },
             outputs: FusionOutputs { log_depth: "log_depth".into(), log_scale: "log_scale".into() },
             provenance: serde_json::Value::Null,
         };
@@ -314,6 +326,21 @@ mod tests {
         pad(&v, &l, false, &mut padded);
         assert_eq!(&padded[..4], &[4.5, 20.0, 0.0, 0.0]);
         assert!(padded[4..].iter().all(|&x| x == 0.0));
+    }
+
+    #[test]
+    fn sidecars_with_and_without_log_s_parse() {
+        let old = r#"{"slots": 4, "downsample": 2, "pad_multiple": 16, "confidence_tau": 0.1,
+            "inputs": {"rgb": "rgb", "proposals": "proposals"}, "outputs": {"log_depth": "log_depth", "log_scale": "log_scale"}}"#;
+        let config: FusionModelConfig = serde_json::from_str(old).unwrap();
+        assert_eq!(config.inputs.log_s, None);
+        // Serialising an old config does not invent the field.
+        assert!(!serde_json::to_string(&config).unwrap().contains(r#""log_s""#));
+        let new = old.replace(r#""proposals": "proposals"}"#, r#""proposals": "proposals", "log_s": "ln_s"}"#);
+        let config: FusionModelConfig = serde_json::from_str(&new).unwrap();
+        assert_eq!(config.inputs.log_s.as_deref(), Some("ln_s"));
+        let typo = old.replace(r#""proposals": "proposals"}"#, r#""proposals": "proposals", "log_scale": "ln_s"}"#);
+        assert!(serde_json::from_str::<FusionModelConfig>(&typo).is_err(), "unknown input keys are rejected");
     }
 
     #[test]

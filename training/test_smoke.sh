@@ -1,0 +1,35 @@
+#!/usr/bin/env bash
+# CI smoke test of training/ (well under 2 minutes): exports a few synthetic samples with
+# the given flowdepth binary, trains a few steps, exports ONNX, checks that the model loads
+# in ONNX Runtime with dynamic H/W and matches torch, that the sidecar is what
+# FusionModelConfig accepts, that contract.py agrees with its hand examples, and that
+# flowdepth runs the smoke model (and a probe model) exactly as contract.py does.
+#
+#   training/test_smoke.sh BIN        # BIN: a flowdepth binary, debug or release
+#   FLOWDEPTH_BIN=BIN training/test_smoke.sh
+#
+# Needs training/setup.sh (run here; idempotent) and scripts/setup's .venv.
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$root"
+bin="${1:-${FLOWDEPTH_BIN:-}}"
+if [ -z "$bin" ] || [ ! -x "$bin" ]; then
+    echo "usage: $0 FLOWDEPTH_BINARY (or FLOWDEPTH_BIN=...)" >&2
+    exit 2
+fi
+bin="$(cd "$(dirname "$bin")" && pwd)/$(basename "$bin")"
+training/setup.sh
+tmp="$(mktemp -d)"
+trap 'rm -rf "$tmp"' EXIT
+start=$SECONDS
+/usr/bin/python3 training/test_contract.py >/dev/null
+.venv/bin/python training/test_contract.py >/dev/null
+"$bin" export-fusion-data --out "$tmp/data" --source synthetic:4 --seed 3 --threads 2 >/dev/null
+OPENBLAS_NUM_THREADS=1 /usr/bin/python3 training/train_fusion.py --data "$tmp/data" --out "$tmp/models" \
+    --run "$tmp/run" --steps 3 --seed 1 --threads 2 --smoke >"$tmp/train.log" 2>&1 || { cat "$tmp/train.log"; exit 1; }
+for f in fusion.onnx fusion.json fusion_loss.png; do
+    [ -s "$tmp/models/$f" ] || { echo "test_smoke: no $f" >&2; exit 1; }
+done
+.venv/bin/python training/check_onnx.py "$tmp/models/fusion.onnx" --reference "$tmp/run/reference.npz" >/dev/null
+.venv/bin/python training/probe_rust.py "$bin" --model "$tmp/models/fusion.onnx" >/dev/null
+echo "training smoke test passed in $((SECONDS - start)) s"
