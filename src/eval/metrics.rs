@@ -11,7 +11,7 @@
 
 use std::ops::Range;
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::grid::ScalarMap;
@@ -88,8 +88,8 @@ impl EvalSettings {
 }
 
 /// The metrics of one image, or their mean over images (see [`MeanMetrics`]). The
-/// serialized keys are those of the golden `result.json`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+/// serialized keys are those of the golden `result.json`; `eval merge` reads them back.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct DepthMetrics {
     /// mean(|gt - pred| / gt).
     pub abs_rel: f64,
@@ -118,7 +118,7 @@ pub struct DepthMetrics {
     /// Pixels used.
     pub n: usize,
     /// median(gt) / median(pred), present only when median-scaled.
-    #[serde(skip_serializing_if = "Option::is_none")]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub scale: Option<f64>,
 }
 

@@ -20,7 +20,7 @@ use std::path::Path;
 use plotters::style::RGBColor;
 use serde::Serialize;
 
-use super::metrics::MeanMetrics;
+use super::metrics::{DepthMetrics, MeanMetrics};
 use super::plots;
 use super::rows::{Aggregate, FrameRow, NINE, Status, aggregate, metric_value, write_rows_csv, write_rows_json};
 use super::run::{ConfigRecord, RunRecord};
@@ -263,7 +263,7 @@ tr.failed td {{ background: #fdd; }} tr.skipped td {{ color: #888; }}
             Status::Failed => " class=\"failed\"",
             _ => " class=\"skipped\"",
         };
-        let m = |f: fn(&super::rows::MetricRow) -> f64, v: &Option<super::rows::MetricRow>| v.as_ref().map_or("-".into(), |m| fmt(f(m)));
+        let m = |f: fn(&DepthMetrics) -> f64, v: &Option<DepthMetrics>| v.as_ref().map_or("-".into(), |m| fmt(f(m)));
         let _ = write!(
             s,
             "<tr{class}><td class=\"l\">{}</td><td class=\"l\">{}</td><td class=\"l\">{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.1}%</td><td>{:.0}</td></tr>\n",

@@ -49,68 +49,6 @@ impl Status {
     }
 }
 
-/// One image's metrics (the fields of [`DepthMetrics`]), storable and readable.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct MetricRow {
-    pub abs_rel: f64,
-    pub sq_rel: f64,
-    pub rmse: f64,
-    pub rmse_log: f64,
-    pub irmse: f64,
-    pub silog: f64,
-    pub a1: f64,
-    pub a2: f64,
-    pub a3: f64,
-    pub irmse_devkit: f64,
-    pub silog_devkit: f64,
-    pub sq_rel_devkit: f64,
-    pub n: usize,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub scale: Option<f64>,
-}
-
-impl From<&DepthMetrics> for MetricRow {
-    fn from(m: &DepthMetrics) -> Self {
-        MetricRow {
-            abs_rel: m.abs_rel,
-            sq_rel: m.sq_rel,
-            rmse: m.rmse,
-            rmse_log: m.rmse_log,
-            irmse: m.irmse,
-            silog: m.silog,
-            a1: m.a1,
-            a2: m.a2,
-            a3: m.a3,
-            irmse_devkit: m.irmse_devkit,
-            silog_devkit: m.silog_devkit,
-            sq_rel_devkit: m.sq_rel_devkit,
-            n: m.n,
-            scale: m.scale,
-        }
-    }
-}
-
-impl From<&MetricRow> for DepthMetrics {
-    fn from(m: &MetricRow) -> Self {
-        DepthMetrics {
-            abs_rel: m.abs_rel,
-            sq_rel: m.sq_rel,
-            rmse: m.rmse,
-            rmse_log: m.rmse_log,
-            irmse: m.irmse,
-            silog: m.silog,
-            a1: m.a1,
-            a2: m.a2,
-            a3: m.a3,
-            irmse_devkit: m.irmse_devkit,
-            silog_devkit: m.silog_devkit,
-            sq_rel_devkit: m.sq_rel_devkit,
-            n: m.n,
-            scale: m.scale,
-        }
-    }
-}
-
 /// The paper's nine metrics, in table order: (key, label, lower is better).
 pub const NINE: [(&str, &str, bool); 9] = [
     ("abs_rel", "AbsRel", true),
@@ -242,9 +180,9 @@ pub struct FrameRow {
     /// `pred_pixels / gt_pixels` (0 without ground truth).
     pub coverage: f64,
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub metric: Option<MetricRow>,
+    pub metric: Option<DepthMetrics>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub median_scaled: Option<MetricRow>,
+    pub median_scaled: Option<DepthMetrics>,
     pub timing_ms: StageTimes,
     pub depth_bins: Bins,
     pub confidence_bins: Bins,
@@ -253,7 +191,7 @@ pub struct FrameRow {
 
 impl FrameRow {
     pub fn report(&self) -> Option<Report> {
-        Some(Report { raw: self.metric.as_ref()?.into(), median_scaled: self.median_scaled.as_ref()?.into() })
+        Some(Report { raw: self.metric?, median_scaled: self.median_scaled? })
     }
 }
 
@@ -475,8 +413,7 @@ pub fn write_rows_csv(rows: &[FrameRow]) -> String {
         for m in [&r.metric, &r.median_scaled] {
             match m {
                 Some(m) => {
-                    let d: DepthMetrics = m.into();
-                    f.extend(metric_keys[..9].iter().map(|k| metric_value(&d, k).to_string()));
+                    f.extend(metric_keys[..9].iter().map(|k| metric_value(m, k).to_string()));
                     f.push(m.n.to_string());
                 }
                 None => f.extend(std::iter::repeat_n(String::new(), metric_keys.len())),

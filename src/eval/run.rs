@@ -24,7 +24,7 @@ use super::fusion_data::PoseNoise;
 use super::metrics::{Crop, EvalSettings, MIN_DEPTH, image_report};
 use super::progress::{Progress, ProgressMode};
 use super::report;
-use super::rows::{Bins, CONFIDENCE_BINS, DEPTH_BINS, FrameFiles, FrameRow, MetricRow, StageTimes, Status, file_stem};
+use super::rows::{Bins, CONFIDENCE_BINS, DEPTH_BINS, FrameFiles, FrameRow, StageTimes, Status, file_stem};
 use crate::camera::{Pose, centre};
 use crate::error::{Error, Result};
 use crate::flow::FlowProvider;
@@ -506,8 +506,8 @@ impl Runner<'_> {
                 row.gt_pixels = gt_pixels;
                 match image_report(&result.depth, gt, &settings)? {
                     Some(report) => {
-                        row.metric = Some(MetricRow::from(&report.raw));
-                        row.median_scaled = Some(MetricRow::from(&report.median_scaled));
+                        row.metric = Some(report.raw);
+                        row.median_scaled = Some(report.median_scaled);
                         row.pred_pixels = report.raw.n;
                         row.coverage = report.raw.n as f64 / gt_pixels.max(1) as f64;
                         row.depth_bins = depth_bins;
