@@ -12,7 +12,7 @@ fusion` makes it: GT x U(0.85, 1.15), 7x7 box blur, 5% noise, 20% cut out, defau
 confidence 0.5), the network on RGB alone (s = 1, ln s = 0 as in flowdepth); and the network's mean
 abs_rel by decile of its fused confidence.
 
-    .venv/bin/python training/eval_heldout.py --model models/fusion.onnx --data /work/fusion-data/heldout [--json OUT]
+    .venv/bin/python training/eval_heldout.py --model models/fusion.onnx --data out/fusion-data/heldout [--json OUT]
 """
 
 import argparse

@@ -3,27 +3,27 @@
 # evaluation set) with flowdepth itself, so that the network learns the errors of real
 # proposals (built-in flow, pose refinement from perturbed poses, flow-to-depth).
 #
-#   training/export_data.sh train   [OUT]  # default OUT /work/fusion-data/train
-#   training/export_data.sh heldout [OUT]  # default OUT /work/fusion-data/heldout
+#   training/export_data.sh train   [OUT]  # default OUT out/fusion-data/train
+#   training/export_data.sh heldout [OUT]  # default OUT out/fusion-data/heldout
 #
 # Training frames: 7-Scenes redkitchen 0-199 and ICL-NUIM livingroom1 0-149 only (sources
 # are chosen among the exported range's frames, so no held-out frame is ever read), plus
 # procedural synthetic streets and rooms. Held out (evaluation only, never trained on):
 # 7-Scenes 200-299. The output is generated data: keep it out of the repository
 # (7-Scenes is licensed for non-commercial research use only).
-# Environment: FLOWDEPTH_BIN (default: target-train release build), DATA (../shared/data),
+# Environment: FLOWDEPTH_BIN (default: target/release/flowdepth), DATA (../shared/data),
 # SEED (1), SYNTHETIC (600 samples), THREADS (2).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
-bin="${FLOWDEPTH_BIN:-/work/target-train/release/flowdepth}"
+bin="${FLOWDEPTH_BIN:-${CARGO_TARGET_DIR:-$root/target}/release/flowdepth}"
 data="${DATA:-../shared/data}"
 seed="${SEED:-1}"
 threads="${THREADS:-2}"
 which="${1:-train}"
 case "$which" in
     train)
-        out="${2:-/work/fusion-data/train}"
+        out="${2:-$root/out/fusion-data/train}"
         "$bin" export-fusion-data --out "$out" \
             --source "seven_scenes:$data/seven_scenes/redkitchen:0..200:2" \
             --source "icl_nuim:$data/icl_nuim_augmented/livingroom1_clean_micro:0..150:2" \
@@ -31,7 +31,7 @@ case "$which" in
             --pose-noise 1,0.05 --seed "$seed" --threads "$threads"
         ;;
     heldout)
-        out="${2:-/work/fusion-data/heldout}"
+        out="${2:-$root/out/fusion-data/heldout}"
         "$bin" export-fusion-data --out "$out" \
             --source "seven_scenes:$data/seven_scenes/redkitchen:200..300:5" \
             --pose-noise 1,0.05 --seed "$((seed + 100))" --threads "$threads"

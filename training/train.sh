@@ -7,11 +7,11 @@
 #
 # Needs: training/setup.sh (Debian python3-torch etc.; run here, idempotent) and
 # scripts/setup (.venv with onnxruntime, the ONNX Runtime library for flowdepth).
-# Environment: SEED (1), STEPS (12000), FUSION_DATA (/work/fusion-data: generated data and
+# Environment: SEED (1), STEPS (12000), FUSION_DATA (out/fusion-data: generated data and
 # run folders, never in the repository), THREADS (2), and which flowdepth makes the data:
 # FLOWDEPTH_REV (default HEAD): that commit, extracted with `git archive` (read-only; the
 # working tree's uncommitted changes do not leak in) under $FUSION_DATA/src/<commit> and
-# built there (release, --locked, CARGO_TARGET_DIR default /work/target-train); or
+# built there (release, --locked, CARGO_TARGET_DIR default $FUSION_DATA/target); or
 # FLOWDEPTH_BIN: a binary you built yourself (recorded by its sha256).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -19,7 +19,7 @@ cd "$root"
 seed="${SEED:-1}"
 steps="${STEPS:-12000}"
 threads="${THREADS:-2}"
-data="${FUSION_DATA:-/work/fusion-data}"
+data="${FUSION_DATA:-$root/out/fusion-data}"
 training/setup.sh
 if ! .venv/bin/python -c 'import onnxruntime, onnx, cv2' 2>/dev/null; then
     echo "train.sh: .venv lacks onnxruntime/onnx/opencv: run scripts/setup first" >&2
@@ -45,8 +45,9 @@ if [ -z "${FLOWDEPTH_BIN:-}" ]; then
         git archive "$commit" | tar -x -C "$src.tmp"
         mv "$src.tmp" "$src"
     fi
-    (cd "$src" && CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-/work/target-train}" cargo build --release --locked --quiet)
-    FLOWDEPTH_BIN="${CARGO_TARGET_DIR:-/work/target-train}/release/flowdepth"
+    target="${CARGO_TARGET_DIR:-$data/target}"
+    (cd "$src" && CARGO_TARGET_DIR="$target" cargo build --release --locked --quiet)
+    FLOWDEPTH_BIN="$target/release/flowdepth"
     export FLOWDEPTH_COMMIT="$commit"
 fi
 export FLOWDEPTH_BIN

@@ -2,8 +2,8 @@
 """Trains the fusion network (paper sec. III-C) on a `flowdepth export-fusion-data` folder
 and writes `fusion.onnx`, its sidecar `fusion.json` and the loss curve `fusion_loss.png`.
 
-    /usr/bin/python3 training/train_fusion.py --data /work/fusion-data/train --out models \
-        --run /work/fusion-data/runs/main --steps 2500 --seed 1 --threads 2
+    /usr/bin/python3 training/train_fusion.py --data out/fusion-data/train --out models \
+        --run out/fusion-data/runs/main --steps 12000 --seed 1 --threads 2
 
 Everything follows the tensor contract of `src/fusion/onnx.rs` (numpy implementation:
 `contract.py`, checked against the Rust code by `probe_rust.py`): the network sees the

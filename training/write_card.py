@@ -155,8 +155,8 @@ def main():
       "source poses perturbed by up to 1 deg / 5 cm (uniform, seeded), pose refinement, flow-to-depth; so the network "
       "sees the real errors of the proposals. **Held out, never trained on or used for model selection:** 7-Scenes "
       "redkitchen 200-299 and ICL-NUIM 150-210. Validation (monitoring only, no selection: the final weights are "
-      f"used): {data['validation']}. The exported data lives outside the repository "
-      "(`/work/fusion-data/`); no 7-Scenes data is committed.\n")
+      f"used): {data['validation']}. The exported data lives outside the repository's "
+      f"tracked files (`{os.path.dirname(os.path.abspath(args.run.rstrip('/'))).rsplit('/runs', 1)[0]}/`); no 7-Scenes data is committed.\n")
     w("Licence note: the weights were trained on 7-Scenes frames, whose terms allow non-commercial research use only; "
       "treat the model under the same restriction.\n")
 
