@@ -16,6 +16,7 @@ use flowdepth::flow::supplied::FlowDir;
 use flowdepth::fusion::{FusionMode, Fusions};
 use flowdepth::outputs::OutputOptions;
 use flowdepth::eval::datasets;
+use flowdepth::eval::run::Selection;
 use flowdepth::eval::fusion_data::{self, ExportSettings, ExportSource, PoseNoise};
 use flowdepth::{bench, manifest, outputs, pipeline};
 
@@ -223,12 +224,10 @@ fn flow(a: &Path, b: &Path, out: &Path, viz: Option<&Path>, estimator: &dyn Flow
 
 fn export_fusion_data(out: &Path, specs: &[String], noise: PoseNoise, seed: u64, flows: &dyn FlowProvider) -> flowdepth::Result<()> {
     let bad = |spec: &str, why: &str| Error::invalid("--source", format!("{spec:?}: {why}"));
-    let range = |spec: &str, r: &str| -> flowdepth::Result<std::ops::Range<usize>> {
-        let (a, b) = r.split_once("..").ok_or_else(|| bad(spec, "expected a frame range A..B"))?;
-        match (a.parse::<usize>(), b.parse::<usize>()) {
-            (Ok(a), Ok(b)) if a < b => Ok(a..b),
-            _ => Err(bad(spec, "expected a frame range A..B with A < B")),
-        }
+    let range = |spec: &str, r: &str| match Selection::parse_frames(r) {
+        Ok(Selection::Frames { start, end }) => Ok(start..end),
+        Ok(_) => Err(bad(spec, "expected a frame range")),
+        Err(why) => Err(bad(spec, &why)),
     };
     let mut sequences = Vec::new();
     let mut synthetic = Vec::new();
@@ -246,12 +245,7 @@ fn export_fusion_data(out: &Path, specs: &[String], noise: PoseNoise, seed: u64,
                 let sequence = if *kind == "seven_scenes" {
                     datasets::seven_scenes::load(root, frames.clone())?
                 } else {
-                    let log = std::fs::read_dir(root)
-                        .map_err(|e| Error::file(root, e))?
-                        .filter_map(|e| e.ok().map(|e| e.path()))
-                        .find(|p| p.extension().is_some_and(|x| x == "log"))
-                        .ok_or_else(|| Error::file(root, "no .log trajectory in this folder"))?;
-                    datasets::icl_nuim::load(root, &log, frames.clone())?
+                    datasets::icl_nuim::load(root, &datasets::icl_nuim::find_trajectory(root)?, frames.clone())?
                 };
                 let targets: Vec<usize> = (0..sequence.frames.len()).step_by(step).collect();
                 sequences.push((kind.to_string(), sequence, targets));

@@ -126,6 +126,19 @@ pub struct ExternalProposal {
     pub confidence: Option<ScalarMap>,
 }
 
+impl ExternalProposal {
+    /// Its fusion slot: the depth with its confidence, or the default confidence where
+    /// it has depth.
+    pub fn to_slot(&self) -> Proposal {
+        let confidence = self.confidence.clone().unwrap_or_else(|| Grid {
+            width: self.depth.width,
+            height: self.depth.height,
+            data: self.depth.data.iter().map(|&d| if d > 0.0 { DEFAULT_EXTERNAL_CONFIDENCE } else { 0.0 }).collect(),
+        });
+        Proposal { depth: self.depth.clone(), confidence }
+    }
+}
+
 /// A window and what to do with it.
 #[derive(Debug, Clone, Copy)]
 pub struct Request<'a> {
@@ -225,6 +238,16 @@ pub fn estimate(request: &Request, flows: &dyn FlowProvider, fusions: &Fusions) 
     for (&target, proposals) in request.external {
         check_external(request.frames, target, proposals)?;
     }
+    // Every target's slots are checked before any flow is computed.
+    for (target, sources) in &plan {
+        let (n_sources, n_external) = (sources.frames().count(), request.external.get(target).map_or(0, Vec::len));
+        if n_sources + n_external > SLOTS {
+            return Err(Error::invalid(
+                format!("frames[{target}].proposals"),
+                format!("{n_sources} flow proposals and {n_external} external ones exceed the {SLOTS} proposal slots"),
+            ));
+        }
+    }
     let fusion = fusions.get(request.options.fusion)?;
     plan.into_iter()
         .map(|(target, sources)| {
@@ -247,13 +270,6 @@ fn estimate_target(
     let tf = &frames[target];
     let (w, h) = (tf.image.width, tf.image.height);
     let sigma = options.sigma.unwrap_or_else(|| default_sigma(w));
-    let n_sources = sources.frames().count();
-    if n_sources + external.len() > SLOTS {
-        return Err(Error::invalid(
-            format!("frames[{target}].proposals"),
-            format!("{n_sources} flow proposals and {} external ones exceed the {SLOTS} proposal slots", external.len()),
-        ));
-    }
     let mut timings = Timings::default();
     let mut flow_slots = Vec::new();
     let mut results = Vec::new();
@@ -289,17 +305,10 @@ fn estimate_target(
         flow_slots.push(proposal);
     }
     // Flow proposals by increasing baseline, then the external ones.
-    let mut order: Vec<usize> = (0..results.len()).collect();
-    order.sort_by(|&a, &b| results[a].baseline_m.total_cmp(&results[b].baseline_m));
-    let mut slots: Vec<Proposal> = order.iter().map(|&i| flow_slots[i].clone()).collect();
-    slots.extend(external.iter().map(|e| Proposal {
-        confidence: e.confidence.clone().unwrap_or_else(|| Grid {
-            width: w,
-            height: h,
-            data: e.depth.data.iter().map(|&d| if d > 0.0 { DEFAULT_EXTERNAL_CONFIDENCE } else { 0.0 }).collect(),
-        }),
-        depth: e.depth.clone(),
-    }));
+    let mut by_baseline: Vec<(f64, Proposal)> = results.iter().map(|r| r.baseline_m).zip(flow_slots).collect();
+    by_baseline.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let mut slots: Vec<Proposal> = by_baseline.into_iter().map(|(_, p)| p).collect();
+    slots.extend(external.iter().map(ExternalProposal::to_slot));
     let clock = Instant::now();
     let Proposal { depth, confidence } = fusion.fuse(&tf.image, &slots)?;
     timings.fusion_ms = ms(clock);

@@ -82,6 +82,22 @@ fn bad_external_proposals_are_clear_errors() {
     assert!(e.contains("2 flow proposals and 3 external ones exceed the 4 proposal slots"), "{e}");
 }
 
+/// What the test models compute from slot 0's depth `depth` (`w` x `h`): ln d averaged
+/// over 2 x 2 blocks (edge blocks hold fewer pixels), resized back bilinearly.
+fn block_mean_log_upsampled(depth: &[f32], w: usize, h: usize) -> Vec<f32> {
+    let (rw, rh) = (w.div_ceil(2), h.div_ceil(2));
+    let mut reduced = vec![0f32; rw * rh];
+    let mut count = vec![0f32; rw * rh];
+    for r in 0..h {
+        for c in 0..w {
+            reduced[(r / 2) * rw + c / 2] += depth[r * w + c].ln();
+            count[(r / 2) * rw + c / 2] += 1.0;
+        }
+    }
+    let reduced: Vec<f32> = reduced.iter().zip(&count).map(|(v, n)| v / n).collect();
+    flowdepth::grid::resize_bilinear(&reduced, rw, rh, w, h)
+}
+
 #[test]
 fn onnx_fusion_follows_the_tensor_contract() {
     let net = OnnxFusion::load(&test_model("fusion_slot0"), &OnnxFusionOptions::default()).unwrap();
@@ -95,17 +111,7 @@ fn onnx_fusion_follows_the_tensor_contract() {
     let fused = net.fuse(&image, &[slot0.clone(), slot1]).unwrap();
     // The prediction: the network returns slot 0's reduced ln d - ln s; the Rust side adds
     // ln s back, so D = exp(bilinear(block mean of ln d)) whatever s is.
-    let (rw, rh) = (w.div_ceil(2), h.div_ceil(2));
-    let mut reduced = vec![0f32; rw * rh];
-    let mut count = vec![0f32; rw * rh];
-    for r in 0..h {
-        for c in 0..w {
-            reduced[(r / 2) * rw + c / 2] += depth[r * w + c].ln();
-            count[(r / 2) * rw + c / 2] += 1.0;
-        }
-    }
-    let reduced: Vec<f32> = reduced.iter().zip(&count).map(|(s, n)| s / n).collect();
-    let expected = flowdepth::grid::resize_bilinear(&reduced, rw, rh, w, h);
+    let expected = block_mean_log_upsampled(&depth, w, h);
     for i in 0..w * h {
         let want = expected[i].exp();
         assert!((fused.depth.data[i] - want).abs() <= 1e-4 * want, "pixel {i}: {} vs {want}", fused.depth.data[i]);
@@ -139,17 +145,7 @@ fn onnx_fusion_feeds_ln_s_to_models_that_take_it() {
     let s = flowdepth::fusion::onnx::proposal_scale(&slots).unwrap();
     assert!(s > 2.0, "the test needs s far from 1, got {s}");
     let fused = net.fuse(&image, &slots).unwrap();
-    let (rw, rh) = (w.div_ceil(2), h.div_ceil(2));
-    let mut reduced = vec![0f32; rw * rh];
-    let mut count = vec![0f32; rw * rh];
-    for r in 0..h {
-        for c in 0..w {
-            reduced[(r / 2) * rw + c / 2] += depth[r * w + c].ln();
-            count[(r / 2) * rw + c / 2] += 1.0;
-        }
-    }
-    let reduced: Vec<f32> = reduced.iter().zip(&count).map(|(v, n)| v / n).collect();
-    let expected = flowdepth::grid::resize_bilinear(&reduced, rw, rh, w, h);
+    let expected = block_mean_log_upsampled(&depth, w, h);
     for i in 0..w * h {
         let want = s * expected[i].exp();
         assert!((fused.depth.data[i] - want).abs() <= 1e-4 * want, "pixel {i}: {} vs {want} (s = {s})", fused.depth.data[i]);

@@ -237,21 +237,27 @@ pub fn decode_frame(i: usize, frame: &FrameInput, default: Option<&Intrinsics>, 
     Ok(Frame { name, image, intrinsics: k, c2w })
 }
 
+/// Checks a raw little-endian float32 buffer of `width` x `height` pixels with `channels`
+/// floats each (`what` names it in errors) and yields its floats.
+fn raw_f32s<'a>(data: &'a [u8], w: usize, h: usize, channels: usize, what: &str, field: &str) -> Result<impl Iterator<Item = f32> + 'a> {
+    let bad = |m: String| Error::invalid(field, m);
+    if w == 0 || h == 0 {
+        return Err(bad(format!("float32 {what}s need a width and height, got {w}x{h}")));
+    }
+    let want = w.checked_mul(h).and_then(|n| n.checked_mul(4 * channels)).ok_or_else(|| bad(format!("absurd size {w}x{h}")))?;
+    if data.len() != want {
+        return Err(bad(format!("{w}x{h} float32 {what} needs {want} bytes, got {}", data.len())));
+    }
+    Ok(data.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])))
+}
+
 /// Decodes a dense map (depth or confidence).
 pub fn decode_map(map: &MapInput, field: &str) -> Result<ScalarMap> {
     let bad = |m: String| Error::invalid(field, m);
     match map.encoding {
         MapEncoding::Float32 => {
-            let (w, h) = (map.width, map.height);
-            if w == 0 || h == 0 {
-                return Err(bad(format!("float32 maps need a width and height, got {w}x{h}")));
-            }
-            let want = w.checked_mul(h).and_then(|n| n.checked_mul(4)).ok_or_else(|| bad(format!("absurd size {w}x{h}")))?;
-            if map.data.len() != want {
-                return Err(bad(format!("{w}x{h} float32 map needs {want} bytes, got {}", map.data.len())));
-            }
-            let data = map.data.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
-            Ok(Grid { width: w, height: h, data })
+            let data = raw_f32s(&map.data, map.width, map.height, 1, "map", field)?.collect();
+            Ok(Grid { width: map.width, height: map.height, data })
         }
         MapEncoding::Png16 => {
             let scale = map.scale.ok_or_else(|| Error::invalid(format!("{field}.scale"), "a 16-bit PNG map needs its scale (stored value per unit)"))?;
@@ -267,17 +273,9 @@ pub fn decode_flow(flow: &FlowInput, field: &str) -> Result<FlowField> {
     let bad = |m: String| Error::invalid(field, m);
     match flow.encoding {
         FlowEncoding::Float32 => {
-            let (w, h) = (flow.width, flow.height);
-            if w == 0 || h == 0 {
-                return Err(bad(format!("float32 flows need a width and height, got {w}x{h}")));
-            }
-            let want = w.checked_mul(h).and_then(|n| n.checked_mul(8)).ok_or_else(|| bad(format!("absurd size {w}x{h}")))?;
-            if flow.data.len() != want {
-                return Err(bad(format!("{w}x{h} float32 flow needs {want} bytes, got {}", flow.data.len())));
-            }
-            let f = |b: &[u8]| f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
-            let data = flow.data.chunks_exact(8).map(|b| [f(&b[..4]), f(&b[4..])]).collect();
-            Ok(Grid { width: w, height: h, data })
+            let mut v = raw_f32s(&flow.data, flow.width, flow.height, 2, "flow", field)?;
+            let data = std::iter::from_fn(|| Some([v.next()?, v.next()?])).collect();
+            Ok(Grid { width: flow.width, height: flow.height, data })
         }
         FlowEncoding::Flo => flo::decode_flo(&flow.data).map_err(bad),
         FlowEncoding::Npy => npy::decode_npy_flow(&flow.data).map_err(bad),

@@ -35,7 +35,7 @@ use crate::fusion::classical::ClassicalFusion;
 use crate::fusion::onnx::OnnxFusion;
 use crate::fusion::{BestProposal, Fusion, Fusions, FusionMode};
 use crate::grid::{FlowField, Grid, ScalarMap};
-use crate::pipeline::{Frame, Options, Request, estimate};
+use crate::pipeline::{ExternalProposal, Frame, Options, Request, estimate};
 use crate::proposal::Proposal;
 
 /// Flows computed once per (target, source) and reused by every row.
@@ -144,7 +144,6 @@ fn evaluate(sequence: &Sequence, step: usize, flow: &dyn FlowEstimator, network:
             }
         };
         let Some(slots) = run(true)? else { continue };
-        let unrefined = run(false)?.unwrap_or_default();
         let image = &frames[t].image;
         let best = slots.iter().max_by_key(|p| p.confidence.data.iter().filter(|&&c| c >= 0.5).count()).cloned().unwrap_or_else(|| BestProposal.fuse(image, &[]).expect("empty fuse"));
         let best_depth = masked(&best, 0.5);
@@ -160,9 +159,8 @@ fn evaluate(sequence: &Sequence, step: usize, flow: &dyn FlowEstimator, network:
                     }
                 }
                 let mut with_external = slots.clone();
-                let ext = simulated_external(&gt, &mut rng);
-                let conf = Grid { width: ext.width, height: ext.height, data: ext.data.iter().map(|&d| if d > 0.0 { crate::fusion::DEFAULT_EXTERNAL_CONFIDENCE } else { 0.0 }).collect() };
-                with_external.push(Proposal { depth: ext, confidence: conf });
+                with_external.push(ExternalProposal { depth: simulated_external(&gt, &mut rng), confidence: None }.to_slot());
+                let unrefined = run(false)?.unwrap_or_default();
                 preds.push(Some(net.fuse(image, &unrefined)?.depth));
                 preds.push(Some(with_refine.depth));
                 preds.push(Some(net.fuse(image, &with_external)?.depth));

@@ -121,6 +121,17 @@ pub struct ExportSettings<'a> {
     pub refine: bool,
 }
 
+/// Runs the pipeline for target `t` alone; `None` when the target has no source.
+fn estimate_one(frames: &[Frame], t: usize, options: &Options, flows: &dyn FlowProvider, fusions: &Fusions) -> Result<Option<TargetResult>> {
+    let external = Default::default();
+    let request = Request { frames, targets: Some(&[t]), options, external: &external };
+    match estimate(&request, flows, fusions) {
+        Ok(mut r) => Ok(Some(r.remove(0))),
+        Err(Error::InvalidInput { message, .. }) if message.contains("has no source") => Ok(None),
+        Err(e) => Err(e),
+    }
+}
+
 /// Runs the pipeline on `targets` of a dataset sequence (sources among all its frames) and
 /// writes one sample per target that has a source; returns the index entries.
 fn export_sequence(out: &Path, label: &str, sequence: &Sequence, targets: &[usize], settings: &ExportSettings, index: &mut Index) -> Result<()> {
@@ -130,13 +141,7 @@ fn export_sequence(out: &Path, label: &str, sequence: &Sequence, targets: &[usiz
     let fusions = Fusions::new(None);
     for &t in targets {
         let noisy = perturb_frames(&frames, t, &settings.noise, false, &mut rng);
-        let external = Default::default();
-        let request = Request { frames: &noisy, targets: Some(&[t]), options: &options, external: &external };
-        let result = match estimate(&request, settings.flows, &fusions) {
-            Ok(mut r) => r.remove(0),
-            Err(Error::InvalidInput { message, .. }) if message.contains("has no source") => continue,
-            Err(e) => return Err(e),
-        };
+        let Some(result) = estimate_one(&noisy, t, &options, settings.flows, &fusions)? else { continue };
         let frame = &frames[t];
         let Some(gt) = sequence.frames[t].ground_truth(frame.image.width, frame.image.height)? else { continue };
         let id = format!("{label}_{}", frame.name);
@@ -204,13 +209,7 @@ fn export_synthetic(out: &Path, count: usize, settings: &ExportSettings, index: 
         let t = 2;
         let noisy = perturb_frames(&frames, t, &settings.noise, false, &mut rng);
         let options = Options { scene: setting, refine: settings.refine, fusion: Some(FusionMode::None), ..Options::default() };
-        let external = Default::default();
-        let request = Request { frames: &noisy, targets: Some(&[t]), options: &options, external: &external };
-        let result = match estimate(&request, settings.flows, &fusions) {
-            Ok(mut r) => r.remove(0),
-            Err(Error::InvalidInput { message, .. }) if message.contains("has no source") => continue,
-            Err(e) => return Err(e),
-        };
+        let Some(result) = estimate_one(&noisy, t, &options, settings.flows, &fusions)? else { continue };
         let id = format!("synthetic_{n:05}");
         let meta = serde_json::json!({"source": "synthetic", "setting": setting, "pose_noise": settings.noise, "sources": result.sources.len()});
         write_sample(out, &id, &frames[t], &depths[t], &result, &meta)?;

@@ -43,20 +43,8 @@ fn write(path: &Path, bytes: impl AsRef<[u8]>) -> Result<()> {
 
 /// Base64 (standard alphabet, padded) for data: URIs.
 pub fn base64(bytes: &[u8]) -> String {
-    const ALPHABET: &[u8; 64] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
-    let mut out = String::with_capacity(bytes.len().div_ceil(3) * 4);
-    for chunk in bytes.chunks(3) {
-        let b = [chunk[0], *chunk.get(1).unwrap_or(&0), *chunk.get(2).unwrap_or(&0)];
-        let n = (u32::from(b[0]) << 16) | (u32::from(b[1]) << 8) | u32::from(b[2]);
-        for k in 0..4 {
-            if k <= chunk.len() {
-                out.push(ALPHABET[(n >> (18 - 6 * k) & 63) as usize] as char);
-            } else {
-                out.push('=');
-            }
-        }
-    }
-    out
+    use ::base64::Engine as _;
+    ::base64::engine::general_purpose::STANDARD.encode(bytes)
 }
 
 fn html_escape(s: &str) -> String {
@@ -114,12 +102,21 @@ fn metrics_table_md(m: &MeanMetrics, label: &str, coverage: Option<f64>) -> Stri
     line
 }
 
+/// The shard and merge part of a report's settings line (empty for a plain run).
+fn provenance(run: &RunRecord) -> String {
+    let mut s = run.shard.map_or(String::new(), |sh| format!(", shard {}/{}", sh.index, sh.count));
+    if !run.merged_from.is_empty() {
+        let _ = write!(s, ", merged from {} outputs", run.merged_from.len());
+    }
+    s
+}
+
 fn markdown(record: &ConfigRecord, run: &RunRecord, agg: &Aggregate) -> String {
     let mut s = String::new();
     let _ = writeln!(s, "# flowdepth eval: {} `{}`\n", record.format.as_str(), record.root);
     let _ = writeln!(
         s,
-        "flow `{}`, fusion `{}`, pose refinement {}, pose noise {} deg / {} m, depth cap {} m, crop {}; {} targets{}{}.\n",
+        "flow `{}`, fusion `{}`, pose refinement {}, pose noise {} deg / {} m, depth cap {} m, crop {}; {} targets{}.\n",
         record.flow,
         record.fusion,
         if record.options.refine { "on" } else { "off" },
@@ -128,8 +125,7 @@ fn markdown(record: &ConfigRecord, run: &RunRecord, agg: &Aggregate) -> String {
         record.max_depth,
         record.crop,
         record.targets,
-        run.shard.map_or(String::new(), |sh| format!(", shard {}/{}", sh.index, sh.count)),
-        if run.merged_from.is_empty() { String::new() } else { format!(", merged from {} outputs", run.merged_from.len()) },
+        provenance(run),
     );
     let f = &agg.frames;
     let _ = writeln!(
@@ -195,7 +191,7 @@ tr.failed td {{ background: #fdd; }} tr.skipped td {{ color: #888; }}
     );
     let _ = write!(
         s,
-        "<p>flow <code>{}</code>, fusion <code>{}</code>, pose refinement {}, pose noise {} deg / {} m, depth cap {} m, crop {}, {} targets{}{}.</p>\n",
+        "<p>flow <code>{}</code>, fusion <code>{}</code>, pose refinement {}, pose noise {} deg / {} m, depth cap {} m, crop {}, {} targets{}.</p>\n",
         html_escape(&record.flow),
         html_escape(&record.fusion),
         if record.options.refine { "on" } else { "off" },
@@ -204,8 +200,7 @@ tr.failed td {{ background: #fdd; }} tr.skipped td {{ color: #888; }}
         record.max_depth,
         record.crop,
         record.targets,
-        run.shard.map_or(String::new(), |sh| format!(", shard {}/{}", sh.index, sh.count)),
-        if run.merged_from.is_empty() { String::new() } else { format!(", merged from {} outputs", run.merged_from.len()) }
+        provenance(run)
     );
     let f = &agg.frames;
     let _ = write!(

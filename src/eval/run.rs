@@ -30,7 +30,7 @@ use crate::error::{Error, Result};
 use crate::flow::FlowProvider;
 use crate::fusion::Fusions;
 use crate::grid::{RgbImage, ScalarMap};
-use crate::io::npy::encode_npy_map;
+use crate::io::npy::write_npy_map;
 use crate::pipeline::{self, Frame, Options, Request};
 use crate::select::select_sources;
 
@@ -226,12 +226,6 @@ pub fn parse_crop(s: &str) -> std::result::Result<Crop, String> {
         "garg" => Ok(Crop::Garg),
         "eigen" => Ok(Crop::Eigen),
         _ => Err(format!("unknown crop {s:?}: expected none, garg or eigen")),
-    }
-}
-
-impl ConfigRecord {
-    pub fn settings(&self) -> EvalSettings {
-        EvalSettings { min_depth: self.min_depth, max_depth: self.max_depth, crop: parse_crop(&self.crop).unwrap_or_default(), median_scaling: false }
     }
 }
 
@@ -452,7 +446,7 @@ impl Runner<'_> {
             confidence_bins: Bins::default(),
             files: FrameFiles::default(),
         };
-        if let Err(e) = self.evaluate_into(&mut row, target, started) {
+        if let Err(e) = self.evaluate_into(&mut row, target) {
             row.status = Status::Failed;
             row.message = Some(e.to_string());
         }
@@ -460,7 +454,7 @@ impl Runner<'_> {
         row
     }
 
-    fn evaluate_into(&mut self, row: &mut FrameRow, target: Target, started: Instant) -> Result<()> {
+    fn evaluate_into(&mut self, row: &mut FrameRow, target: Target) -> Result<()> {
         let config = self.config;
         let (_, seq) = &self.dataset.sequences[target.sequence];
         let i = target.index;
@@ -534,7 +528,7 @@ impl Runner<'_> {
         let write = |dir: &str, map: &ScalarMap| -> Result<String> {
             let rel = format!("{dir}/{stem}.npy");
             let path = config.out.join(&rel);
-            std::fs::write(&path, encode_npy_map(map)).map_err(|e| Error::file(&path, e))?;
+            write_npy_map(&path, map)?;
             Ok(rel)
         };
         row.files.depth = Some(write("depth", &result.depth)?);
@@ -543,7 +537,6 @@ impl Runner<'_> {
             row.files.gt = Some(write("gt", gt)?);
         }
         row.timing_ms.write = ms(clock);
-        let _ = started;
         Ok(())
     }
 }

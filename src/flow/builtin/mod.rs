@@ -272,7 +272,7 @@ impl BuiltinFlow {
             let grid = PatchGrid::new(lw, lh, p.patch_stride);
             let level_prior = prior
                 .filter(|_| coarsest - l < p.epipolar_levels)
-                .map(|pr| LevelPrior::new(pr, l, lw, lh, 0.5 * lw.max(lh) as f64));
+                .map(|pr| LevelPrior::new(pr, l, lw, lh));
             let coarse = flow.take();
             let candidates = |x: f32, y: f32, out: &mut Vec<[f32; 2]>| {
                 out.push(match &coarse {

@@ -16,8 +16,7 @@ use crate::flow::PosePrior;
 pub(super) struct LevelPrior {
     h: Matrix3<f64>,
     e: Vector3<f64>,
-    /// Longest epipolar search in pixels of the level; 0 gives the infinite-depth
-    /// candidate only.
+    /// Longest epipolar search in pixels of the level: half its larger side.
     search_len: f64,
     /// The level's last column and row: candidates must land inside the source image.
     max: [f64; 2],
@@ -33,13 +32,13 @@ fn at_level(k: &Intrinsics, level: usize) -> Intrinsics {
 
 impl LevelPrior {
     /// The prior on pyramid level `level`, `w` x `h` pixels.
-    pub fn new(prior: &PosePrior, level: usize, w: usize, h: usize, search_len: f64) -> LevelPrior {
+    pub fn new(prior: &PosePrior, level: usize, w: usize, h: usize) -> LevelPrior {
         let (kt, ks) = (at_level(&prior.k_target, level), at_level(&prior.k_source, level));
         let r = prior.t_ts.rotation.matrix();
         let hm = ks.matrix() * r * kt.inverse_matrix();
         let e = ks.matrix() * prior.t_ts.translation.vector;
         let max = [w.saturating_sub(1) as f64, h.saturating_sub(1) as f64];
-        LevelPrior { h: hm, e, search_len, max }
+        LevelPrior { h: hm, e, search_len: 0.5 * w.max(h) as f64, max }
     }
 
     /// Pushes the flows of target pixel (x, y) at infinite depth and, when searching, at
