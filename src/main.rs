@@ -11,6 +11,7 @@ use flowdepth::flow::{FlowEstimator, FlowProvider};
 use flowdepth::io::image::{read_image, write_png_rgb};
 use flowdepth::io::viz::flow_to_rgb;
 use flowdepth::io::write_flow;
+use flowdepth::refine::RefineOptions;
 use flowdepth::flow::builtin::{BuiltinFlow, Preset};
 use flowdepth::flow::supplied::FlowDir;
 use flowdepth::fusion::{FusionMode, Fusions};
@@ -79,6 +80,10 @@ enum Command {
         /// Random pose noise of the source frames, `DEG,M` (up to DEG degrees, M metres).
         #[arg(long, default_value = "1,0.05", value_parser = PoseNoise::parse)]
         pose_noise: PoseNoise,
+        /// Refine with a Gaussian prior on the rotation change of this standard deviation,
+        /// degrees (default: no prior).
+        #[arg(long)]
+        rotation_prior_deg: Option<f64>,
         #[arg(long, default_value_t = 0)]
         seed: u64,
         #[command(flatten)]
@@ -123,6 +128,17 @@ enum BenchCommand {
         #[arg(long, default_value = "medium")]
         preset: Preset,
     },
+    /// Pose refinement with and without the rotation prior on 7-Scenes from perturbed
+    /// poses: median proposal errors on frames 0-199 (where the prior's weight was chosen)
+    /// and 200-299.
+    Refine {
+        /// The shared data folder.
+        #[arg(long, env = "FLOWDEPTH_DATA", default_value = "../shared/data")]
+        data: PathBuf,
+        /// Pose noise on every source, exactly `DEG,M`.
+        #[arg(long, default_value = "1,0.05", value_parser = PoseNoise::parse)]
+        pose_noise: PoseNoise,
+    },
     /// The fusion ablation on the held-out 7-Scenes and ICL-NUIM frames.
     Fusion {
         /// The shared data folder.
@@ -166,8 +182,9 @@ fn main() -> ExitCode {
         Command::Flow { a, b, out, viz, flow: args } => {
             args.estimator(threads).and_then(|e| flow(&a, &b, &out, viz.as_deref(), &e))
         }
-        Command::ExportFusionData { out, sources, pose_noise, seed, flow } => {
-            flow.estimator(threads).and_then(|e| export_fusion_data(&out, &sources, pose_noise, seed, &e))
+        Command::ExportFusionData { out, sources, pose_noise, rotation_prior_deg, seed, flow } => {
+            let refine = RefineOptions { rotation_prior_deg, ..RefineOptions::default() };
+            refine.validate().and_then(|()| flow.estimator(threads)).and_then(|e| export_fusion_data(&out, &sources, pose_noise, refine, seed, &e))
         }
         Command::Serve(args) => flowdepth::api::serve(args, threads),
         Command::Eval(cli) => flowdepth::eval::cli::main(&cli, threads),
@@ -182,6 +199,9 @@ fn main() -> ExitCode {
         Command::Bench { which: BenchCommand::Pipeline { runs, fusion } } => fusion.fusions(threads, None).and_then(|f| {
             bench::pipeline::run(&BuiltinFlow::new(Preset::Medium), &f, runs.max(1)).map(|report| print!("{report}"))
         }),
+        Command::Bench { which: BenchCommand::Refine { data, pose_noise } } => {
+            bench::refine::run(&data, &BuiltinFlow::new(Preset::Medium), pose_noise, &[0..200, 200..300]).map(|report| print!("{report}"))
+        }
         Command::Bench { which: BenchCommand::Depth { data, preset } } => {
             bench::depth::run(&data, &BuiltinFlow::new(preset), threads).map(|report| print!("{report}"))
         }
@@ -222,7 +242,7 @@ fn flow(a: &Path, b: &Path, out: &Path, viz: Option<&Path>, estimator: &dyn Flow
     viz.map_or(Ok(()), |path| write_png_rgb(path, &flow_to_rgb(&field, None)))
 }
 
-fn export_fusion_data(out: &Path, specs: &[String], noise: PoseNoise, seed: u64, flows: &dyn FlowProvider) -> flowdepth::Result<()> {
+fn export_fusion_data(out: &Path, specs: &[String], noise: PoseNoise, refine: RefineOptions, seed: u64, flows: &dyn FlowProvider) -> flowdepth::Result<()> {
     let bad = |spec: &str, why: &str| Error::invalid("--source", format!("{spec:?}: {why}"));
     let range = |spec: &str, r: &str| match Selection::parse_frames(r) {
         Ok(Selection::Frames { start, end }) => Ok(start..end),
@@ -258,7 +278,7 @@ fn export_fusion_data(out: &Path, specs: &[String], noise: PoseNoise, seed: u64,
         .map(|(label, sequence, targets)| ExportSource::Sequence { label, sequence, targets: targets.clone() })
         .collect();
     sources.extend(synthetic.into_iter().map(|count| ExportSource::Synthetic { count }));
-    let settings = ExportSettings { flows, noise, seed, refine: true };
+    let settings = ExportSettings { flows, noise, seed, refine: Some(refine) };
     let n = fusion_data::export(out, &sources, &settings)?;
     println!("wrote {n} samples to {}", out.display());
     Ok(())

@@ -77,11 +77,7 @@ impl Options {
                 return Err(Error::invalid("options.sigma", format!("must be a finite number > 0, got {s}")));
             }
         }
-        let r = &self.refine_options;
-        if r.max_pixels == 0 || r.max_rounds == 0 || r.max_iterations == 0 {
-            return Err(Error::invalid("options.refine_options", "max_pixels, max_rounds and max_iterations must be >= 1"));
-        }
-        Ok(())
+        self.refine_options.validate()
     }
 }
 

@@ -9,6 +9,12 @@
 //! L-BFGS-B; around the current pose no bounds are needed, so this is argmin's L-BFGS
 //! (More-Thuente line search) with exact gradients, restarted from its own result
 //! while the objective improves.
+//!
+//! Optionally the initial rotation's accuracy is known (an IMU, odometry): then the
+//! objective is the posterior -mean C + kappa/2 (|Log(R R0^T)| / sigma_R)^2, a Gaussian
+//! prior of standard deviation sigma_R on the rotation change. With narrow,
+//! rotation-heavy indoor pairs the confidence alone hardly tells a small rotation from a
+//! change of translation direction, and the prior keeps that trade from drifting.
 
 use std::sync::Mutex;
 
@@ -34,11 +40,54 @@ pub struct RefineOptions {
     pub max_rounds: usize,
     /// Iterations per L-BFGS run.
     pub max_iterations: u64,
+    /// Standard deviation in degrees of the initial rotation's error, for a Gaussian prior
+    /// on the rotation change; `None`: no prior (the paper's objective alone).
+    pub rotation_prior_deg: Option<f64>,
 }
 
 impl Default for RefineOptions {
     fn default() -> Self {
-        RefineOptions { max_pixels: 16_384, max_rounds: 6, max_iterations: 60 }
+        RefineOptions { max_pixels: 16_384, max_rounds: 6, max_iterations: 60, rotation_prior_deg: None }
+    }
+}
+
+impl RefineOptions {
+    pub fn validate(&self) -> Result<()> {
+        if self.max_pixels == 0 || self.max_rounds == 0 || self.max_iterations == 0 {
+            return Err(Error::invalid("options.refine_options", "max_pixels, max_rounds and max_iterations must be >= 1"));
+        }
+        if let Some(sd) = self.rotation_prior_deg {
+            if !(sd.is_finite() && sd > 0.0) {
+                return Err(Error::invalid("options.refine_options.rotation_prior_deg", format!("must be a finite number > 0, got {sd}")));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// kappa of the rotation prior, in units of mean confidence: chosen on 7-Scenes
+/// redkitchen frames 0-199 (training frames) with poses perturbed by 1 deg / 5 cm, where
+/// 0.002-0.02 all beat no prior and 0.01 was best.
+pub const ROTATION_PRIOR_WEIGHT: f64 = 0.01;
+
+/// The prior term: kappa/2 (|v| / sigma_R)^2 with v = Log(R R0^T), and its gradient
+/// with respect to v.
+#[derive(Clone, Copy)]
+struct RotationPrior {
+    initial: Rotation3<f64>,
+    /// kappa / sigma_R^2 (radians).
+    stiffness: f64,
+}
+
+impl RotationPrior {
+    fn new(initial: &Pose, options: &RefineOptions) -> Option<Self> {
+        options.rotation_prior_deg.map(|sd| RotationPrior { initial: initial.rotation, stiffness: ROTATION_PRIOR_WEIGHT / sd.to_radians().powi(2) })
+    }
+
+    /// (penalty, v).
+    fn at(&self, rotation: &Rotation3<f64>) -> (f64, Vector3<f64>) {
+        let v = (rotation * self.initial.inverse()).scaled_axis();
+        (0.5 * self.stiffness * v.norm_squared(), v)
     }
 }
 
@@ -73,9 +122,14 @@ pub fn refine_pose(
     }
     let pixels = PixelSample::new(flow, Sampling::at_most(flow.width, flow.height, options.max_pixels));
     let sampled_pixels = pixels.len().max(1);
+    options.validate()?;
+    let prior = RotationPrior::new(initial, options);
     let mean_objective =
         |pose: &Pose| objective(&pixels, &TwoView { k_target, k_source, t_ts: pose }, sigma) / sampled_pixels as f64;
+    // What the search maximises: the mean confidence less the prior's penalty.
+    let posterior = |pose: &Pose| mean_objective(pose) - prior.map_or(0.0, |p| p.at(&pose.rotation).0);
     let before = mean_objective(initial);
+    let mut best = posterior(initial);
     let mut result = Refinement {
         t_ts: *initial,
         objective_before: before,
@@ -86,7 +140,7 @@ pub fn refine_pose(
         sampled_pixels,
     };
     while result.rounds < options.max_rounds {
-        let problem = PoseProblem::new(&pixels, k_target, k_source, result.t_ts, sigma);
+        let problem = PoseProblem::new(&pixels, k_target, k_source, result.t_ts, sigma, prior);
         let solver = LBFGS::new(MoreThuenteLineSearch::new(), 7)
             .with_tolerance_grad(1e-8)
             .and_then(|s| s.with_tolerance_cost(1e-9))
@@ -98,16 +152,17 @@ pub fn refine_pose(
             .run();
         result.rounds += 1;
         result.iterations += run.as_ref().map_or(0, |r| r.state().get_iter());
-        let best = problem.best.into_inner().unwrap_or_else(|e| e.into_inner());
-        result.evaluations += best.evaluations;
-        let Some((y, _)) = best.point else { break };
+        let book = problem.best.into_inner().unwrap_or_else(|e| e.into_inner());
+        result.evaluations += book.evaluations;
+        let Some((y, _)) = book.point else { break };
         let candidate = problem_pose(&result.t_ts, &y, t_norm);
-        let value = mean_objective(&candidate);
-        if value <= result.objective_after + 1e-9 {
+        let value = posterior(&candidate);
+        if value <= best + 1e-9 {
             break;
         }
+        best = value;
         result.t_ts = candidate;
-        result.objective_after = value;
+        result.objective_after = mean_objective(&candidate);
     }
     Ok(result)
 }
@@ -148,6 +203,7 @@ struct PoseProblem<'a> {
     t_norm: f64,
     sigma: f64,
     inv_pixels: f64,
+    prior: Option<RotationPrior>,
     best: Mutex<Evaluations>,
 }
 
@@ -161,7 +217,7 @@ struct Evaluations {
 }
 
 impl<'a> PoseProblem<'a> {
-    fn new(pixels: &'a PixelSample, k_target: &'a Intrinsics, k_source: &'a Intrinsics, base: Pose, sigma: f64) -> Self {
+    fn new(pixels: &'a PixelSample, k_target: &'a Intrinsics, k_source: &'a Intrinsics, base: Pose, sigma: f64, prior: Option<RotationPrior>) -> Self {
         PoseProblem {
             pixels,
             k_target,
@@ -170,6 +226,7 @@ impl<'a> PoseProblem<'a> {
             t_norm: base.translation.vector.norm(),
             sigma,
             inv_pixels: 1.0 / pixels.len().max(1) as f64,
+            prior,
             best: Mutex::new(Evaluations::default()),
         }
     }
@@ -185,18 +242,24 @@ impl<'a> PoseProblem<'a> {
         let pose = problem_pose(&self.base, y, self.t_norm);
         let view = TwoView { k_target: self.k_target, k_source: self.k_source, t_ts: &pose };
         let og = objective_gradient(self.pixels, &view, self.sigma);
-        let cost = -og.value * self.inv_pixels;
+        let mut cost = -og.value * self.inv_pixels;
         // Rotation: chain the left-perturbation gradient through Exp.
         let w = Vector3::new(y[0], y[1], y[2]);
-        let g_w = left_jacobian(&w).transpose() * og.grad_rotation;
+        let j_w = left_jacobian(&w).transpose();
+        let mut g_w = j_w * og.grad_rotation * -self.inv_pixels;
+        if let Some(prior) = &self.prior {
+            // v = Log(Exp(w) R_base R0^T): dv = J_l(v)^-1 J_l(w) dw, and J_l(v)^-T v = v.
+            let (penalty, v) = prior.at(&pose.rotation);
+            cost += penalty;
+            g_w += j_w * v * prior.stiffness;
+        }
         // Direction: t = |t0| u / |u|, dt/du = |t0| (I - u^ u^T) / |u|.
         let (dir, e1, e2) = direction_frame(&self.base.translation.vector);
         let u = dir + e1 * y[3] + e2 * y[4];
         let un = u.norm();
         let uh = u / un;
         let g_u = (og.grad_translation - uh * uh.dot(&og.grad_translation)) * (self.t_norm / un);
-        let grad: Vec<f64> =
-            [g_w.x, g_w.y, g_w.z, g_u.dot(&e1), g_u.dot(&e2)].iter().map(|g| -g * self.inv_pixels).collect();
+        let grad = vec![g_w.x, g_w.y, g_w.z, -g_u.dot(&e1) * self.inv_pixels, -g_u.dot(&e2) * self.inv_pixels];
         book.evaluations += 1;
         if book.point.as_ref().is_none_or(|(_, c)| cost < *c) {
             book.point = Some((y.to_vec(), cost));
@@ -258,5 +321,55 @@ mod tests {
         let flow = crate::grid::Grid::filled(4, 4, [0.0f32, 0.0]);
         let e = refine_pose(&flow, &k, &k, &Pose::identity(), 1.0, &RefineOptions::default()).unwrap_err();
         assert!(e.to_string().contains("zero baseline"));
+    }
+
+    fn scene() -> crate::synthetic::TwoViewScene {
+        use rand::SeedableRng;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        crate::synthetic::two_view_scene(&mut rng, 96, 72, crate::synthetic::Motion::Sideways, crate::select::ScenePreset::Indoor)
+    }
+
+    #[test]
+    fn prior_gradient_matches_central_differences() {
+        let s = scene();
+        let initial = Pose::from_parts(s.t_ts.translation, Rotation3::new(Vector3::new(0.01, -0.02, 0.015)) * s.t_ts.rotation);
+        let options = RefineOptions { rotation_prior_deg: Some(0.5), ..Default::default() };
+        let pixels = PixelSample::new(&s.flow, Sampling::at_most(s.flow.width, s.flow.height, 4096));
+        let base = Pose::from_parts(initial.translation, Rotation3::new(Vector3::new(-0.004, 0.003, 0.002)) * initial.rotation);
+        let problem = PoseProblem::new(&pixels, &s.k_target, &s.k_source, base, 2.0, RotationPrior::new(&initial, &options));
+        let y = [0.002, -0.001, 0.003, 0.01, -0.02];
+        let (_, grad) = problem.evaluate(&y);
+        for i in 0..5 {
+            let h = 1e-6;
+            let (mut a, mut b) = (y.to_vec(), y.to_vec());
+            a[i] += h;
+            b[i] -= h;
+            let numeric = (problem.evaluate(&a).0 - problem.evaluate(&b).0) / (2.0 * h);
+            assert!((numeric - grad[i]).abs() <= 1e-4 * numeric.abs().max(1e-3), "component {i}: {numeric} vs {}", grad[i]);
+        }
+    }
+
+    #[test]
+    fn prior_holds_the_rotation_near_the_initial_one() {
+        let s = scene();
+        let initial = Pose::from_parts(s.t_ts.translation, Rotation3::new(Vector3::new(0.0, 0.02, 0.0)) * s.t_ts.rotation);
+        let change = |options: &RefineOptions| {
+            let r = refine_pose(&s.flow, &s.k_target, &s.k_source, &initial, 2.0, options).unwrap();
+            crate::camera::rotation_error_deg(&r.t_ts, &initial)
+        };
+        let free = change(&RefineOptions::default());
+        let tight = change(&RefineOptions { rotation_prior_deg: Some(0.01), ..Default::default() });
+        assert!(free > 0.9, "without a prior the exact flow pulls the rotation back to the truth: moved {free} deg");
+        assert!(tight < 0.5 * free, "a tight prior must hold the rotation: moved {tight} deg vs {free} deg");
+    }
+
+    #[test]
+    fn bad_prior_is_an_error() {
+        let s = scene();
+        for sd in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+            let options = RefineOptions { rotation_prior_deg: Some(sd), ..Default::default() };
+            let e = refine_pose(&s.flow, &s.k_target, &s.k_source, &s.t_ts, 2.0, &options).unwrap_err();
+            assert!(e.to_string().contains("rotation_prior_deg"), "{e}");
+        }
     }
 }

@@ -11,8 +11,11 @@
 # procedural synthetic streets and rooms. Held out (evaluation only, never trained on):
 # 7-Scenes 200-299. The output is generated data: keep it out of the repository
 # (7-Scenes is licensed for non-commercial research use only).
+# Every real target is exported DRAWS times, each with its own draw of the pose noise;
+# the refinement uses a 1 deg rotation prior (the noise's rotation bound; see README
+# "Pose refinement with a rotation prior"), as `bench fusion` does.
 # Environment: FLOWDEPTH_BIN (default: target/release/flowdepth), DATA (../shared/data),
-# SEED (1), SYNTHETIC (600 samples), THREADS (2).
+# SEED (1), SYNTHETIC (600 samples), DRAWS (2), THREADS (2).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
@@ -21,20 +24,21 @@ data="${DATA:-../shared/data}"
 seed="${SEED:-1}"
 threads="${THREADS:-2}"
 which="${1:-train}"
+draws="${DRAWS:-2}"
+repeat() { for _ in $(seq "$draws"); do printf -- '--source\n%s\n' "$@"; done; }
 case "$which" in
     train)
         out="${2:-$root/out/fusion-data/train}"
-        "$bin" export-fusion-data --out "$out" \
-            --source "seven_scenes:$data/seven_scenes/redkitchen:0..200:2" \
-            --source "icl_nuim:$data/icl_nuim_augmented/livingroom1_clean_micro:0..150:2" \
-            --source "synthetic:${SYNTHETIC:-600}" \
-            --pose-noise 1,0.05 --seed "$seed" --threads "$threads"
+        mapfile -t real < <(repeat "seven_scenes:$data/seven_scenes/redkitchen:0..200" \
+            "icl_nuim:$data/icl_nuim_augmented/livingroom1_clean_micro:0..150")
+        "$bin" export-fusion-data --out "$out" "${real[@]}" --source "synthetic:${SYNTHETIC:-600}" \
+            --pose-noise 1,0.05 --rotation-prior-deg 1 --seed "$seed" --threads "$threads"
         ;;
     heldout)
         out="${2:-$root/out/fusion-data/heldout}"
         "$bin" export-fusion-data --out "$out" \
             --source "seven_scenes:$data/seven_scenes/redkitchen:200..300:5" \
-            --pose-noise 1,0.05 --seed "$((seed + 100))" --threads "$threads"
+            --pose-noise 1,0.05 --rotation-prior-deg 1 --seed "$((seed + 100))" --threads "$threads"
         ;;
     *)
         echo "usage: $0 train|heldout [OUT]" >&2
@@ -43,9 +47,9 @@ case "$which" in
 esac
 # Provenance of the export: the binary and the source tree it was built from (the commit,
 # whether the tree differed from it, and a fingerprint of the working tree's src/).
-/usr/bin/env python3 - "$out" "$bin" "$which" "$seed" "${SYNTHETIC:-600}" <<'PY'
+/usr/bin/env python3 - "$out" "$bin" "$which" "$seed" "${SYNTHETIC:-600}" "$draws" <<'PY'
 import datetime, hashlib, json, os, subprocess, sys
-out, binary, which, seed, synthetic = sys.argv[1:]
+out, binary, which, seed, synthetic, draws = sys.argv[1:]
 def git(*a):
     try:
         return subprocess.run(["git", *a], capture_output=True, text=True, check=True).stdout.strip()
@@ -67,6 +71,7 @@ counts = {}
 for s in index["samples"]:
     counts[s["source"]] = counts.get(s["source"], 0) + 1
 info = {"which": which, "seed": int(seed), "synthetic": int(synthetic) if which == "train" else 0,
+        "draws": int(draws) if which == "train" else 1,
         "samples": counts, "binary": os.path.abspath(binary), "binary_sha256": sha(binary),
         "binary_mtime": datetime.datetime.fromtimestamp(os.path.getmtime(binary)).isoformat(timespec="seconds"),
         "built_from_commit": os.environ.get("FLOWDEPTH_COMMIT"),

@@ -566,8 +566,8 @@ def main():
             "export_command": args.data_command,
             "samples": counts,
             "sources": {
-                "seven_scenes": "Microsoft 7-Scenes redkitchen frames 0-199 (targets every 2nd; non-commercial research use only)",
-                "icl_nuim": "Augmented ICL-NUIM livingroom1 frames 0-149 (targets every 2nd; CC BY 3.0)",
+                "seven_scenes": "Microsoft 7-Scenes redkitchen frames 0-199 (every frame a target, once per pose-noise draw; non-commercial research use only)",
+                "icl_nuim": "Augmented ICL-NUIM livingroom1 frames 0-149 (every frame a target, once per pose-noise draw; CC BY 3.0)",
                 "synthetic": "flowdepth's procedural streets and rooms (src/synthetic.rs)",
             },
             "held_out_never_trained_on": "7-Scenes redkitchen 200-299, ICL-NUIM livingroom1 150-210",

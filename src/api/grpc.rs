@@ -109,6 +109,7 @@ pub fn options(o: Option<pb::Options>) -> Result<(Options, FlowChoice, OutputSpe
             max_pixels: nonzero(r.max_pixels, defaults.max_pixels),
             max_rounds: nonzero(r.max_rounds, defaults.max_rounds),
             max_iterations: if r.max_iterations == 0 { defaults.max_iterations } else { r.max_iterations as u64 },
+            rotation_prior_deg: r.rotation_prior_deg,
         },
         fusion: match enum_value::<pb::FusionMode>("options.fusion", o.fusion)? {
             pb::FusionMode::Unspecified => None,

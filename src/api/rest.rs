@@ -80,7 +80,7 @@ pub struct OptionsDoc {
     pub sigma: Option<f64>,
     /// Refine each relative pose (default true).
     pub refine: Option<bool>,
-    /// `{"max_pixels": 16384, "max_rounds": 6, "max_iterations": 60}`.
+    /// `{"max_pixels": 16384, "max_rounds": 6, "max_iterations": 60, "rotation_prior_deg": null}`.
     #[schema(value_type = Object)]
     pub refine_options: Option<serde_json::Value>,
     /// `none`, `classical` or `onnx`; default: the network where loaded, else classical.
@@ -590,11 +590,30 @@ fn body_error(status: StatusCode, text: String, limit: usize) -> Error {
     }
 }
 
+/// Reads and drops up to `cap` bytes of a body that will not be used, for at most 5 s,
+/// before the error answer: a client still sending it then reads the answer instead of a
+/// connection reset (a "lingering close"; beyond the cap the connection closes anyway).
+async fn drain(body: axum::body::Body, cap: usize) {
+    use tokio_stream::StreamExt;
+    let mut stream = body.into_data_stream();
+    let _ = tokio::time::timeout(std::time::Duration::from_secs(5), async {
+        let mut seen = 0;
+        while seen < cap {
+            match stream.next().await {
+                Some(Ok(chunk)) => seen += chunk.len(),
+                _ => break,
+            }
+        }
+    })
+    .await;
+}
+
 async fn read_body(request: Request, limit: usize) -> Result<RestBody> {
     let content_type = request.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_ascii_lowercase();
     if let Some(length) = request.headers().get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|v| v.parse::<usize>().ok())
         && length > limit
     {
+        drain(request.into_body(), length.min(limit.saturating_mul(2))).await;
         return Err(body_error(StatusCode::PAYLOAD_TOO_LARGE, String::new(), limit));
     }
     if content_type.starts_with("application/json") {

@@ -121,14 +121,17 @@ pub fn refine_from_perturbed(
     Ok(RefineScore { pairs: errors.len(), errors })
 }
 
-/// Median relative depth error of a proposal over the pixels with ground truth (below
-/// `max_depth_m`), a pixel without proposal depth counting as an error of 1 (depth 0: a
-/// flow that fails on most of the image must not score on the few pixels it gets), and
-/// the fraction of those pixels that have a proposal.
-pub fn median_relative_error(proposal: &Proposal, gt: &ScalarMap, max_depth_m: f64) -> (f64, f64) {
+/// Median relative depth error of a proposal (its depth times `scale`) over the pixels
+/// with ground truth (below `max_depth_m`), a pixel without proposal depth counting as an
+/// error of 1 (depth 0: a flow that fails on most of the image must not score on the few
+/// pixels it gets), and the fraction of those pixels that have a proposal.
+pub fn median_relative_error(proposal: &Proposal, gt: &ScalarMap, max_depth_m: f64, scale: f64) -> (f64, f64) {
     let rel: Vec<f64> = (0..gt.len())
         .filter(|&i| gt.data[i] > 0.0 && (gt.data[i] as f64) < max_depth_m)
-        .map(|i| if proposal.depth.data[i] > 0.0 { ((proposal.depth.data[i] - gt.data[i]) / gt.data[i]).abs() as f64 } else { 1.0 })
+        .map(|i| {
+            let (d, g) = (proposal.depth.data[i] as f64, gt.data[i] as f64);
+            if d > 0.0 { (d * scale - g).abs() / g } else { 1.0 }
+        })
         .collect();
     let covered = (0..gt.len()).filter(|&i| gt.data[i] > 0.0 && (gt.data[i] as f64) < max_depth_m && proposal.depth.data[i] > 0.0).count();
     (median(&rel), covered as f64 / rel.len().max(1) as f64)
@@ -162,7 +165,7 @@ pub fn score_video_pairs(sequence: &Sequence, frames: &[Frame], pairs: &[(usize,
             let view = TwoView { k_target: &tf.intrinsics, k_source: &sf.intrinsics, t_ts: &t_ts };
             let proposal = flow_to_depth(field, &view, default_sigma(tf.image.width));
             let gt = sequence.frames[t].ground_truth(tf.image.width, tf.image.height)?.unwrap_or_else(|| crate::grid::Grid::filled(0, 0, 0.0));
-            Ok(median_relative_error(&proposal, &gt, sequence.max_depth_m))
+            Ok(median_relative_error(&proposal, &gt, sequence.max_depth_m, 1.0))
         })
         .collect()
 }

@@ -9,12 +9,16 @@
 //! - classical fusion (with refinement);
 //! - network without pose refinement;
 //! - network with refinement;
+//! - network with refinement by the paper's objective alone (no rotation prior);
 //! - network with refinement + an external proposal: a **simulated** external depth (the
 //!   ground truth scaled by a random 0.85-1.15, box-blurred, with 5% multiplicative noise
 //!   and 20% of it cut out in rectangles; no confidence map, so the default 0.5);
 //! - network on RGB alone (the paper's "RGB frames only" row): no proposal, so s = 1 and
 //!   the metric columns show how well the network learnt the scene's scale from its
 //!   appearance (read the median-scaled columns for depth up to scale).
+//!
+//! Refinement, unless said, is the posterior with a rotation prior of standard deviation
+//! 1 deg, the noise the bench applies (see [`crate::refine`]).
 //!
 //! Also the mean abs_rel of the network's pixels by decile of its fused confidence.
 
@@ -37,6 +41,7 @@ use crate::fusion::{BestProposal, Fusion, Fusions, FusionMode};
 use crate::grid::{FlowField, Grid, ScalarMap};
 use crate::pipeline::{ExternalProposal, Frame, Options, Request, estimate};
 use crate::proposal::Proposal;
+use crate::refine::RefineOptions;
 
 /// Flows computed once per (target, source) and reused by every row.
 struct CachedFlows<'a> {
@@ -97,12 +102,16 @@ pub fn simulated_external(gt: &ScalarMap, rng: &mut impl Rng) -> ScalarMap {
     out
 }
 
+/// The pose noise on every source: exactly 1 deg and 5 cm.
+const NOISE: PoseNoise = PoseNoise { rotation_deg: 1.0, translation_m: 0.05 };
+
 /// Rows of the ablation, in order.
-const ROWS: [&str; 6] = [
+const ROWS: [&str; 7] = [
     "best single proposal (conf >= 0.5 px only)",
     "classical fusion",
     "network, no pose refinement",
     "network + refinement",
+    "network + refinement, no rotation prior",
     "network + refinement + external (simulated)",
     "network, RGB only",
 ];
@@ -123,7 +132,7 @@ fn masked(p: &Proposal, threshold: f32) -> ScalarMap {
 fn evaluate(sequence: &Sequence, step: usize, flow: &dyn FlowEstimator, network: Option<&OnnxFusion>, seed: u64) -> Result<Scores> {
     let frames = sequence.frames.iter().map(|f| f.load()).collect::<Result<Vec<_>>>()?;
     let settings = EvalSettings::indoor();
-    let noise = PoseNoise { rotation_deg: 1.0, translation_m: 0.05 };
+    let noise = NOISE;
     let flows = CachedFlows { estimator: flow, cache: Mutex::new(HashMap::new()) };
     let none = Fusions::new(None);
     let classical = ClassicalFusion::default();
@@ -133,8 +142,9 @@ fn evaluate(sequence: &Sequence, step: usize, flow: &dyn FlowEstimator, network:
     for t in (0..frames.len()).step_by(step) {
         let noisy = perturb_frames(&frames, t, &noise, true, &mut rng);
         let Some(gt) = sequence.frames[t].ground_truth(frames[t].image.width, frames[t].image.height)? else { continue };
-        let run = |refine: bool| -> Result<Option<Vec<Proposal>>> {
-            let options = Options { scene: sequence.scene, refine, fusion: Some(FusionMode::None), ..Options::default() };
+        let run = |refine: bool, rotation_prior_deg: Option<f64>| -> Result<Option<Vec<Proposal>>> {
+            let refine_options = RefineOptions { rotation_prior_deg, ..RefineOptions::default() };
+            let options = Options { scene: sequence.scene, refine, refine_options, fusion: Some(FusionMode::None), ..Options::default() };
             let external = Default::default();
             let request = Request { frames: &noisy, targets: Some(&[t]), options: &options, external: &external };
             match estimate(&request, &flows, &none) {
@@ -143,7 +153,7 @@ fn evaluate(sequence: &Sequence, step: usize, flow: &dyn FlowEstimator, network:
                 Err(e) => Err(e),
             }
         };
-        let Some(slots) = run(true)? else { continue };
+        let Some(slots) = run(true, Some(NOISE.rotation_deg))? else { continue };
         let image = &frames[t].image;
         let best = slots.iter().max_by_key(|p| p.confidence.data.iter().filter(|&&c| c >= 0.5).count()).cloned().unwrap_or_else(|| BestProposal.fuse(image, &[]).expect("empty fuse"));
         let best_depth = masked(&best, 0.5);
@@ -160,13 +170,15 @@ fn evaluate(sequence: &Sequence, step: usize, flow: &dyn FlowEstimator, network:
                 }
                 let mut with_external = slots.clone();
                 with_external.push(ExternalProposal { depth: simulated_external(&gt, &mut rng), confidence: None }.to_slot());
-                let unrefined = run(false)?.unwrap_or_default();
+                let unrefined = run(false, None)?.unwrap_or_default();
+                let no_prior = run(true, None)?.unwrap_or_default();
                 preds.push(Some(net.fuse(image, &unrefined)?.depth));
                 preds.push(Some(with_refine.depth));
+                preds.push(Some(net.fuse(image, &no_prior)?.depth));
                 preds.push(Some(net.fuse(image, &with_external)?.depth));
                 preds.push(Some(net.fuse(image, &[])?.depth));
             }
-            None => preds.extend([None, None, None, None]),
+            None => preds.extend([None, None, None, None, None]),
         }
         for (i, pred) in preds.into_iter().enumerate() {
             let Some(pred) = pred else { continue };
@@ -204,7 +216,7 @@ pub fn run(data_root: &Path, flow: &dyn FlowEstimator, network: Option<&OnnxFusi
     }
     for (name, sequence) in &sets {
         let s = evaluate(sequence, step, flow, network, 11)?;
-        let _ = writeln!(out, "## {name} (every {step}th frame a target; source poses perturbed by 1 deg / 5 cm)\n");
+        let _ = writeln!(out, "## {name} (every {step}th frame a target; source poses perturbed by 1 deg / 5 cm; refinement with a 1 deg rotation prior unless said)\n");
         let _ = writeln!(out, "| row | images | abs_rel | sq_rel | rmse | rmse_log | a1 | abs_rel (med.) | rmse (med.) | a1 (med.) | dense |");
         let _ = writeln!(out, "|---|---|---|---|---|---|---|---|---|---|---|");
         for (i, row) in ROWS.iter().enumerate() {

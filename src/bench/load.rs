@@ -243,7 +243,12 @@ fn requests(args: &LoadArgs) -> Result<(Vec<u8>, pb::EstimateRequest, String)> {
             } as i32,
             sigma: options.sigma,
             refine: Some(options.refine),
-            refine_options: Some(pb::RefineOptions { max_pixels: r.max_pixels as u32, max_rounds: r.max_rounds as u32, max_iterations: r.max_iterations as u32 }),
+            refine_options: Some(pb::RefineOptions {
+                max_pixels: r.max_pixels as u32,
+                max_rounds: r.max_rounds as u32,
+                max_iterations: r.max_iterations as u32,
+                rotation_prior_deg: r.rotation_prior_deg,
+            }),
             fusion: pb::FusionMode::Classical as i32,
             flow_preset: pb::FlowPreset::Fast as i32,
             ..Default::default()

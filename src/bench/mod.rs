@@ -7,6 +7,7 @@ pub mod fusion;
 pub mod geometry;
 pub mod load;
 pub mod pipeline;
+pub mod refine;
 
 /// Median of a non-empty list of timings (mean of the two middle values for an even count).
 pub fn median(values: &[f64]) -> f64 {

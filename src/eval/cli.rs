@@ -14,6 +14,7 @@ use crate::error::{Error, Result};
 use crate::flow::FlowProvider;
 use crate::fusion::{FusionMode, Fusions};
 use crate::pipeline::Options;
+use crate::refine::RefineOptions;
 
 /// `flowdepth eval [merge]`: everything the CLI's `Eval` variant holds.
 #[derive(Args, Debug, Clone)]
@@ -91,6 +92,10 @@ pub struct EvalArgs {
     /// Skip pose refinement.
     #[arg(long, env = "FLOWDEPTH_EVAL_NO_REFINE")]
     pub no_refine: bool,
+    /// Refine with a Gaussian prior on the rotation change of this standard deviation,
+    /// degrees (the initial rotations' known accuracy; default: no prior).
+    #[arg(long, env = "FLOWDEPTH_EVAL_ROTATION_PRIOR_DEG")]
+    pub rotation_prior_deg: Option<f64>,
     /// Ground truth at or beyond this is not evaluated, metres (default: KITTI 80, indoor 10).
     #[arg(long, env = "FLOWDEPTH_EVAL_MAX_DEPTH")]
     pub max_depth: Option<f64>,
@@ -136,7 +141,9 @@ impl EvalArgs {
             (None, None) => Selection::All,
             (Some(_), Some(_)) => return Err(Error::invalid("--frames", "give --frames or --split, not both")),
         };
-        let options = Options { min_baseline_m: self.min_baseline, sigma: self.sigma, refine: !self.no_refine, fusion, ..Options::default() };
+        let refine_options = RefineOptions { rotation_prior_deg: self.rotation_prior_deg, ..RefineOptions::default() };
+        let options = Options { min_baseline_m: self.min_baseline, sigma: self.sigma, refine: !self.no_refine, refine_options, fusion, ..Options::default() };
+        options.refine_options.validate()?;
         Ok(EvalConfig {
             format: self.format.ok_or_else(|| missing("--format"))?,
             root: self.root.clone().ok_or_else(|| missing("--root"))?,

@@ -7,7 +7,9 @@
 //!
 //! ```text
 //! index.json                 {"slots": 4, "samples": [{"id", "source", "width", "height", "slots_used"}]}
-//! <id>/rgb.png               the target, 8-bit RGB
+//! <id>/rgb.png               the target, 8-bit RGB (id: <source>_<i>_<frame or number>,
+//!                            i the index of the --source: a source given twice is two
+//!                            draws of the pose noise)
 //! <id>/gt.npy                float32 H x W ground-truth depth, metres (0 = unknown)
 //! <id>/slots.npy             float32 4 x 2 x H x W: per slot (depth, confidence); empty = 0
 //! <id>/meta.json             sources, baselines, pose noise, refinement
@@ -28,6 +30,7 @@ use crate::fusion::{Fusions, FusionMode, SLOTS};
 use crate::grid::{Grid, ScalarMap};
 use crate::io::{image::encode_png_rgb, npy::encode_npy_map};
 use crate::pipeline::{Frame, Options, Request, TargetResult, estimate};
+use crate::refine::RefineOptions;
 use crate::select::ScenePreset;
 use crate::synthetic::Scene;
 
@@ -118,7 +121,21 @@ pub struct ExportSettings<'a> {
     pub flows: &'a dyn FlowProvider,
     pub noise: PoseNoise,
     pub seed: u64,
-    pub refine: bool,
+    /// Pose refinement and its options; `None`: no refinement.
+    pub refine: Option<RefineOptions>,
+}
+
+impl ExportSettings<'_> {
+    /// The pipeline options of an export: proposals only, refined as set.
+    fn options(&self, scene: ScenePreset) -> Options {
+        Options {
+            scene,
+            refine: self.refine.is_some(),
+            refine_options: self.refine.unwrap_or_default(),
+            fusion: Some(FusionMode::None),
+            ..Options::default()
+        }
+    }
 }
 
 /// Runs the pipeline for target `t` alone; `None` when the target has no source.
@@ -134,19 +151,19 @@ fn estimate_one(frames: &[Frame], t: usize, options: &Options, flows: &dyn FlowP
 
 /// Runs the pipeline on `targets` of a dataset sequence (sources among all its frames) and
 /// writes one sample per target that has a source; returns the index entries.
-fn export_sequence(out: &Path, label: &str, sequence: &Sequence, targets: &[usize], settings: &ExportSettings, index: &mut Index) -> Result<()> {
+fn export_sequence(out: &Path, id: &str, label: &str, sequence: &Sequence, targets: &[usize], settings: &ExportSettings, index: &mut Index) -> Result<()> {
     let frames = sequence.frames.iter().map(|f| f.load()).collect::<Result<Vec<_>>>()?;
     let mut rng = ChaCha8Rng::seed_from_u64(settings.seed);
-    let options = Options { scene: sequence.scene, refine: settings.refine, fusion: Some(FusionMode::None), ..Options::default() };
+    let options = settings.options(sequence.scene);
     let fusions = Fusions::new(None);
     for &t in targets {
         let noisy = perturb_frames(&frames, t, &settings.noise, false, &mut rng);
         let Some(result) = estimate_one(&noisy, t, &options, settings.flows, &fusions)? else { continue };
         let frame = &frames[t];
         let Some(gt) = sequence.frames[t].ground_truth(frame.image.width, frame.image.height)? else { continue };
-        let id = format!("{label}_{}", frame.name);
+        let id = format!("{id}_{}", frame.name);
         let meta = serde_json::json!({
-            "source": label, "frame": frame.name, "pose_noise": settings.noise,
+            "source": label, "frame": frame.name, "pose_noise": settings.noise, "refine_options": settings.refine,
             "sources": result.sources.iter().map(|s| serde_json::json!({
                 "frame": frames[s.index].name, "baseline_m": s.baseline_m,
                 "objective_before": s.refinement.map(|r| r.objective_before), "objective_after": s.refinement.map(|r| r.objective_after),
@@ -200,7 +217,7 @@ pub fn synthetic_sequence(rng: &mut impl Rng, setting: ScenePreset, width: usize
 
 /// Exports `count` synthetic samples (alternating streets and rooms): the middle frame of
 /// each 5-frame sequence is the target.
-fn export_synthetic(out: &Path, count: usize, settings: &ExportSettings, index: &mut Index) -> Result<()> {
+fn export_synthetic(out: &Path, id: &str, count: usize, settings: &ExportSettings, index: &mut Index) -> Result<()> {
     let mut rng = ChaCha8Rng::seed_from_u64(settings.seed);
     let fusions = Fusions::new(None);
     for n in 0..count {
@@ -208,10 +225,10 @@ fn export_synthetic(out: &Path, count: usize, settings: &ExportSettings, index: 
         let (frames, depths) = synthetic_sequence(&mut rng, setting, w, h, 5);
         let t = 2;
         let noisy = perturb_frames(&frames, t, &settings.noise, false, &mut rng);
-        let options = Options { scene: setting, refine: settings.refine, fusion: Some(FusionMode::None), ..Options::default() };
+        let options = settings.options(setting);
         let Some(result) = estimate_one(&noisy, t, &options, settings.flows, &fusions)? else { continue };
-        let id = format!("synthetic_{n:05}");
-        let meta = serde_json::json!({"source": "synthetic", "setting": setting, "pose_noise": settings.noise, "sources": result.sources.len()});
+        let id = format!("{id}_{n:05}");
+        let meta = serde_json::json!({"source": "synthetic", "setting": setting, "pose_noise": settings.noise, "refine_options": settings.refine, "sources": result.sources.len()});
         write_sample(out, &id, &frames[t], &depths[t], &result, &meta)?;
         index.samples.push(IndexEntry { id, source: "synthetic".into(), width: w, height: h, slots_used: result.slots.len() });
     }
@@ -232,8 +249,10 @@ pub fn export(out: &Path, sources: &[ExportSource], settings: &ExportSettings) -
     for (i, source) in sources.iter().enumerate() {
         let settings = ExportSettings { seed: settings.seed.wrapping_add(i as u64 * 1000), ..*settings };
         match source {
-            ExportSource::Sequence { label, sequence, targets } => export_sequence(out, label, sequence, targets, &settings, &mut index)?,
-            ExportSource::Synthetic { count } => export_synthetic(out, *count, &settings, &mut index)?,
+            ExportSource::Sequence { label, sequence, targets } => {
+                export_sequence(out, &format!("{label}_{i}"), label, sequence, targets, &settings, &mut index)?
+            }
+            ExportSource::Synthetic { count } => export_synthetic(out, &format!("synthetic_{i}"), *count, &settings, &mut index)?,
         }
     }
     let path = out.join("index.json");
