@@ -177,6 +177,10 @@ fn cases() -> Vec<Case> {
         }), 400, &["proposals[0].depth.encoding", "unknown variant `tiff`"]),
         json_case("unknown field", with(base(), |r| r["frames"][0]["colour"] = json!(1)), 400, &["frames[0]", "unknown field `colour`"]),
         json_case("negative sigma", with(base(), |r| r["options"]["sigma"] = json!(-1.0)), 400, &["options.sigma", "must be a finite number > 0"]),
+        json_case("negative rotation prior", with(base(), |r| r["options"]["refine_options"] = json!({"rotation_prior_deg": -1.0})), 400, &[
+            "options.refine_options.rotation_prior_deg",
+            "must be a finite number > 0",
+        ]),
         json_case("onnx fusion without a model", with(base(), |r| r["options"]["fusion"] = json!("onnx")), 400, &["options.fusion", "no fusion model is loaded"]),
         json_case("onnx flow without a model", with(base(), |r| r["flow"] = json!({"backend": "onnx"})), 400, &["options.flow_backend", "no flow model is loaded"]),
         json_case("duplicate frame names", with(base(), |r| r["frames"][1]["name"] = json!("000")), 400, &["frames[1].name", "'000' is also the name of frames[0]"]),
@@ -226,6 +230,12 @@ fn cases() -> Vec<Case> {
         grpc_case("gRPC: NaN in a pose", with_pb(base_pb(), |r| r.frames[0].pose.as_mut().unwrap().matrix[3] = f64::NAN), bad, &["frames[0].pose[0][3]", "NaN is not a finite number"]),
         grpc_case("gRPC: infinite focal length", with_pb(base_pb(), |r| r.frames[1].intrinsics.as_mut().unwrap().fx = f64::INFINITY), bad, &["frames[1].intrinsics.fx", "inf is not a finite number"]),
         grpc_case("gRPC: NaN sigma", with_pb(base_pb(), |r| r.options.as_mut().unwrap().sigma = Some(f64::NAN)), bad, &["options.sigma", "NaN"]),
+        grpc_case(
+            "gRPC: NaN rotation prior",
+            with_pb(base_pb(), |r| r.options.as_mut().unwrap().refine_options = Some(pb::RefineOptions { rotation_prior_deg: Some(f64::NAN), ..Default::default() })),
+            bad,
+            &["options.refine_options.rotation_prior_deg", "NaN"],
+        ),
         grpc_case("gRPC: NaN baseline threshold", with_pb(base_pb(), |r| r.options.as_mut().unwrap().min_baseline_m = Some(f64::NAN)), bad, &["options.min_baseline_m", "NaN"]),
         grpc_case("gRPC: pose of 15 numbers", with_pb(base_pb(), |r| { r.frames[2].pose.as_mut().unwrap().matrix.pop(); }), bad, &["frames[2].pose", "expected 16 numbers", "got 15"]),
         grpc_case("gRPC: missing pose", with_pb(base_pb(), |r| r.frames[0].pose = None), bad, &["frames[0].pose", "missing"]),

@@ -337,4 +337,7 @@ fn bad_input_is_a_clear_error() {
     assert!(String::from_utf8_lossy(&e.stderr).contains("no frame"), "{}", String::from_utf8_lossy(&e.stderr));
     let e = flowdepth().args(["eval", "--format", "icl_nuim", "--shard", "3/3", "--root"]).arg(icl_root()).arg("--out").arg(&out).output().unwrap();
     assert_eq!(e.status.code(), Some(2));
+    let e = flowdepth().args(["eval", "--format", "icl_nuim", "--rotation-prior-deg", "0", "--root"]).arg(icl_root()).arg("--out").arg(&out).output().unwrap();
+    assert_eq!(e.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&e.stderr).contains("rotation_prior_deg: must be a finite number > 0"), "{}", String::from_utf8_lossy(&e.stderr));
 }
