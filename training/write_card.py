@@ -136,8 +136,12 @@ def main():
         w(f"- Data made by flowdepth built from commit `{commit}` "
           + ("(clean `git archive` of it)" if exp.get("built_from_commit") else f"(working tree, dirty: {exp.get('git_dirty')})")
           + f", binary sha256 `{exp.get('binary_sha256', 'n/a')}`, exported {exp.get('exported', 'n/a')}.")
-    w(f"- Training-script state: flowdepth repository at `{(prov.get('flowdepth_git') or {}).get('commit')}`, "
-      f"dirty: {(prov.get('flowdepth_git') or {}).get('dirty')} (others were editing the tree; the data's commit is the one above).")
+    git = prov.get("flowdepth_git") or {}
+    modified = git.get("modified") or []
+    w(f"- Training-script state: flowdepth repository at `{git.get('commit')}`, "
+      + (f"with these files differing from it when the run was recorded: {', '.join(f'`{m}`' for m in modified)}"
+         + (" (the run's own output)" if all(m.split()[-1].startswith("models/") for m in modified) else "") + "."
+         if git.get("dirty") else "clean."))
     w("- Reproducibility: the same command on the same machine type and thread count reproduces the weights "
       "(fixed seeds, deterministic CPU kernels, a fixed step count); other CPUs or torch builds may differ in float rounding. "
       "If the flow code changes, the exported data and so the model change: rerun the command.\n")
