@@ -200,7 +200,7 @@ fn main() -> ExitCode {
             bench::pipeline::run(&BuiltinFlow::new(Preset::Medium), &f, runs.max(1)).map(|report| print!("{report}"))
         }),
         Command::Bench { which: BenchCommand::Refine { data, pose_noise } } => {
-            bench::refine::run(&data, &BuiltinFlow::new(Preset::Medium), pose_noise, &[0..200, 200..300]).map(|report| print!("{report}"))
+            bench::refine::run(&data, &BuiltinFlow::new(Preset::Medium), pose_noise).map(|report| print!("{report}"))
         }
         Command::Bench { which: BenchCommand::Depth { data, preset } } => {
             bench::depth::run(&data, &BuiltinFlow::new(preset), threads).map(|report| print!("{report}"))

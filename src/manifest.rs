@@ -147,13 +147,17 @@ pub fn load_window(path: &Path) -> Result<Window> {
     Ok(Window { frames, targets, external, options: manifest.options })
 }
 
+/// The field a JSON error is about (`frames[2].intrinsics`), or `None` where the text is
+/// not JSON at all (syntax, truncation) or the error is about the whole document.
+pub fn json_error_field(e: &serde_path_to_error::Error<serde_json::Error>) -> Option<String> {
+    let path = e.path().to_string();
+    (!(e.inner().is_syntax() || e.inner().is_eof() || path == ".")).then_some(path)
+}
+
 /// "frames[2].intrinsics: unknown field `fz`, expected one of ... at line 4 column 9".
 fn describe_json_error(e: &serde_path_to_error::Error<serde_json::Error>) -> String {
-    let path = e.path().to_string();
-    let inner = e.inner();
-    if inner.is_syntax() || inner.is_eof() || path == "." {
-        format!("invalid JSON: {inner}")
-    } else {
-        format!("{path}: {inner}")
+    match json_error_field(e) {
+        Some(field) => format!("{field}: {}", e.inner()),
+        None => format!("invalid JSON: {}", e.inner()),
     }
 }

@@ -276,18 +276,18 @@ fn estimate_target(
         let clock = Instant::now();
         let flow = flows.flow(frames, target, source, &prior)?;
         check_flow(&flow, tf, sf)?;
-        timings.flow_ms += ms(clock);
+        timings.flow_ms += ms_since(clock);
         let clock = Instant::now();
         let refinement = if options.refine {
             Some(refine_pose(&flow, &tf.intrinsics, &sf.intrinsics, &t_ts_initial, sigma, &options.refine_options)?)
         } else {
             None
         };
-        timings.refine_ms += ms(clock);
+        timings.refine_ms += ms_since(clock);
         let t_ts = refinement.map_or(t_ts_initial, |r| r.t_ts);
         let clock = Instant::now();
         let proposal = flow_to_depth(&flow, &TwoView { k_target: &tf.intrinsics, k_source: &sf.intrinsics, t_ts: &t_ts }, sigma);
-        timings.proposal_ms += ms(clock);
+        timings.proposal_ms += ms_since(clock);
         let valid = proposal.depth.data.iter().filter(|&&d| d > 0.0).count();
         results.push(SourceResult {
             index: source,
@@ -307,8 +307,8 @@ fn estimate_target(
     slots.extend(external.iter().map(ExternalProposal::to_slot));
     let clock = Instant::now();
     let Proposal { depth, confidence } = fusion.fuse(&tf.image, &slots)?;
-    timings.fusion_ms = ms(clock);
-    timings.total_ms = ms(started);
+    timings.fusion_ms = ms_since(clock);
+    timings.total_ms = ms_since(started);
     Ok(TargetResult { index: target, depth, confidence, fusion: fusion.mode(), slots, sources: results, sigma, timings })
 }
 
@@ -359,6 +359,7 @@ fn check_flow(flow: &FlowField, target: &Frame, source: &Frame) -> Result<()> {
     Ok(())
 }
 
-fn ms(since: Instant) -> f64 {
+/// Milliseconds since `since`.
+pub fn ms_since(since: Instant) -> f64 {
     since.elapsed().as_secs_f64() * 1e3
 }

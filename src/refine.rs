@@ -70,8 +70,8 @@ impl RefineOptions {
 /// 0.002-0.02 all beat no prior and 0.01 was best.
 pub const ROTATION_PRIOR_WEIGHT: f64 = 0.01;
 
-/// The prior term: kappa/2 (|v| / sigma_R)^2 with v = Log(R R0^T), and its gradient
-/// with respect to v.
+/// The prior term kappa/2 (|v| / sigma_R)^2 with v = Log(R R0^T); its gradient with
+/// respect to v is stiffness * v.
 #[derive(Clone, Copy)]
 struct RotationPrior {
     initial: Rotation3<f64>,
@@ -116,20 +116,20 @@ pub fn refine_pose(
     sigma: f64,
     options: &RefineOptions,
 ) -> Result<Refinement> {
+    options.validate()?;
     let t_norm = initial.translation.vector.norm();
     if !(t_norm > 1e-12) {
         return Err(Error::invalid("pose", "cannot refine a relative pose with no translation (zero baseline)"));
     }
     let pixels = PixelSample::new(flow, Sampling::at_most(flow.width, flow.height, options.max_pixels));
     let sampled_pixels = pixels.len().max(1);
-    options.validate()?;
     let prior = RotationPrior::new(initial, options);
     let mean_objective =
         |pose: &Pose| objective(&pixels, &TwoView { k_target, k_source, t_ts: pose }, sigma) / sampled_pixels as f64;
-    // What the search maximises: the mean confidence less the prior's penalty.
-    let posterior = |pose: &Pose| mean_objective(pose) - prior.map_or(0.0, |p| p.at(&pose.rotation).0);
+    // The search maximises the mean confidence less the prior's penalty.
+    let penalty = |rotation: &Rotation3<f64>| prior.map_or(0.0, |p| p.at(rotation).0);
     let before = mean_objective(initial);
-    let mut best = posterior(initial);
+    let mut best = before - penalty(&initial.rotation);
     let mut result = Refinement {
         t_ts: *initial,
         objective_before: before,
@@ -156,13 +156,14 @@ pub fn refine_pose(
         result.evaluations += book.evaluations;
         let Some((y, _)) = book.point else { break };
         let candidate = problem_pose(&result.t_ts, &y, t_norm);
-        let value = posterior(&candidate);
+        let confidence = mean_objective(&candidate);
+        let value = confidence - penalty(&candidate.rotation);
         if value <= best + 1e-9 {
             break;
         }
         best = value;
         result.t_ts = candidate;
-        result.objective_after = mean_objective(&candidate);
+        result.objective_after = confidence;
     }
     Ok(result)
 }

@@ -14,13 +14,14 @@
 # Every real target is exported DRAWS times, each with its own draw of the pose noise;
 # the refinement uses a 1 deg rotation prior (the noise's rotation bound; see README
 # "Pose refinement with a rotation prior"), as `bench fusion` does.
-# Environment: FLOWDEPTH_BIN (default: target/release/flowdepth), DATA (../shared/data),
+# Environment: FLOWDEPTH_BIN (default: target/release/flowdepth), DATA (default
+# FLOWDEPTH_DATA, else ../shared/data),
 # SEED (1), SYNTHETIC (600 samples), DRAWS (2), THREADS (2).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 bin="${FLOWDEPTH_BIN:-${CARGO_TARGET_DIR:-$root/target}/release/flowdepth}"
-data="${DATA:-../shared/data}"
+data="${DATA:-${FLOWDEPTH_DATA:-../shared/data}}"
 seed="${SEED:-1}"
 threads="${THREADS:-2}"
 which="${1:-train}"

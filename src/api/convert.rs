@@ -6,7 +6,6 @@
 
 use std::collections::BTreeMap;
 use std::io::Cursor;
-use std::time::Instant;
 
 use bytes::Bytes;
 
@@ -445,9 +444,4 @@ impl ServiceTimings {
             self.fusion_ms += r.timings.fusion_ms;
         }
     }
-}
-
-/// Milliseconds since `t`.
-pub fn ms_since(t: Instant) -> f64 {
-    t.elapsed().as_secs_f64() * 1e3
 }

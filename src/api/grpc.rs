@@ -72,12 +72,16 @@ pub fn frame_input(i: usize, f: pb::Frame) -> Result<FrameInput> {
     Ok(FrameInput { name: Some(f.name).filter(|n| !n.is_empty()), image, intrinsics: f.intrinsics.as_ref().map(intrinsics), pose })
 }
 
-fn map_input(m: pb::DenseMap, field: &str) -> Result<MapInput> {
-    let encoding = match enum_value::<pb::MapEncoding>(&format!("{field}.encoding"), m.encoding)? {
+fn map_encoding(field: &str, value: i32) -> Result<MapEncoding> {
+    Ok(match enum_value::<pb::MapEncoding>(field, value)? {
         pb::MapEncoding::Unspecified | pb::MapEncoding::Float32 => MapEncoding::Float32,
         pb::MapEncoding::Png16 => MapEncoding::Png16,
         pb::MapEncoding::Npy => MapEncoding::Npy,
-    };
+    })
+}
+
+fn map_input(m: pb::DenseMap, field: &str) -> Result<MapInput> {
+    let encoding = map_encoding(&format!("{field}.encoding"), m.encoding)?;
     Ok(MapInput { encoding, width: m.width as usize, height: m.height as usize, scale: (m.scale != 0.0).then_some(m.scale), data: m.data })
 }
 
@@ -132,11 +136,7 @@ pub fn options(o: Option<pb::Options>) -> Result<(Options, FlowChoice, OutputSpe
         },
     };
     let output = OutputSpec {
-        encoding: match enum_value::<pb::MapEncoding>("options.output_encoding", o.output_encoding)? {
-            pb::MapEncoding::Unspecified | pb::MapEncoding::Float32 => MapEncoding::Float32,
-            pb::MapEncoding::Png16 => MapEncoding::Png16,
-            pb::MapEncoding::Npy => MapEncoding::Npy,
-        },
+        encoding: map_encoding("options.output_encoding", o.output_encoding)?,
         depth_scale: if o.depth_scale == 0.0 { DEFAULT_DEPTH_SCALE } else { o.depth_scale },
         viz: o.include_viz,
     };
@@ -389,13 +389,13 @@ impl pb::depth_service_server::DepthService for GrpcApi {
                 let job_name = name.clone();
                 let outcome = state
                     .inference
-                    .run(deadline, move |engine, ctx| {
+                    .run(deadline, move |engine, _| {
                         let mut w = w.lock().unwrap_or_else(|p| p.into_inner());
                         let input = frame_input(seq as usize, frame.unwrap_or_default()).map(|mut f| {
                             f.name = Some(job_name.clone());
                             f
                         });
-                        let step = w.push(engine, seq, input, ctx, &metrics)?;
+                        let step = w.push(engine, seq, input, &metrics)?;
                         let response = match &step.outcome {
                             TrackOutcome::Depth { result, encoded, names } => {
                                 let names: Vec<&str> = names.iter().map(String::as_str).collect();

@@ -115,22 +115,6 @@ pub struct Limits {
     pub track_window_bytes: usize,
 }
 
-impl Default for Limits {
-    fn default() -> Self {
-        Limits {
-            max_request_bytes: 64 << 20,
-            max_frames: 16,
-            max_pixels: 1 << 22,
-            max_targets: 16,
-            workers: 2,
-            queue: 8,
-            deadline: Duration::from_secs(60),
-            track_window_frames: 8,
-            track_window_bytes: 64 << 20,
-        }
-    }
-}
-
 impl ServeArgs {
     pub fn limits(&self) -> Limits {
         Limits {

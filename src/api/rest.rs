@@ -519,14 +519,9 @@ pub fn estimate_input(r: EstimateRequestJson, parts: &HashMap<String, Bytes>) ->
 /// Parses the JSON request, naming the field of a type error
 /// (`frames[2].intrinsics.fx: invalid type ...`).
 pub fn parse_json(bytes: &[u8]) -> Result<EstimateRequestJson> {
-    serde_path_to_error::deserialize(&mut serde_json::Deserializer::from_slice(bytes)).map_err(|e| {
-        let path = e.path().to_string();
-        let inner = e.inner();
-        if inner.is_syntax() || inner.is_eof() || path == "." {
-            Error::invalid("body", format!("invalid JSON: {inner}"))
-        } else {
-            Error::invalid(path, inner.to_string())
-        }
+    serde_path_to_error::deserialize(&mut serde_json::Deserializer::from_slice(bytes)).map_err(|e| match crate::manifest::json_error_field(&e) {
+        Some(field) => Error::invalid(field, e.inner().to_string()),
+        None => Error::invalid("body", format!("invalid JSON: {}", e.inner())),
     })
 }
 

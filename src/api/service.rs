@@ -4,7 +4,7 @@
 //! encode runs on a worker.
 
 use std::panic::{AssertUnwindSafe, catch_unwind};
-use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
@@ -68,7 +68,7 @@ impl Engine {
     /// asked-for flow for the other pairs.
     pub fn estimate(&self, prepared: &mut Prepared) -> Result<Vec<TargetResult>> {
         let estimator = self.flow_for(&prepared.flow)?;
-        let flows = SuppliedFlows { flows: std::mem::take(&mut prepared.supplied), fallback: Some(estimator) };
+        let flows = SuppliedFlows { flows: std::mem::take(&mut prepared.supplied), fallback: estimator };
         let request = Request {
             frames: &prepared.frames,
             targets: prepared.targets.as_deref(),
@@ -112,8 +112,6 @@ pub struct Inference {
     engine: Arc<Engine>,
     sender: Mutex<Option<SyncSender<Job>>>,
     workers: Mutex<Vec<JoinHandle<()>>>,
-    /// Jobs queued or running.
-    pending: Arc<AtomicUsize>,
     /// Exponential moving average of a job's run time, microseconds (for Retry-After).
     average_us: Arc<AtomicU64>,
     metrics: Arc<Metrics>,
@@ -140,7 +138,6 @@ impl Inference {
             engine,
             sender: Mutex::new(Some(sender)),
             workers: Mutex::new(workers),
-            pending: Arc::new(AtomicUsize::new(0)),
             average_us: Arc::new(AtomicU64::new(200_000)),
             metrics,
         }))
@@ -154,11 +151,6 @@ impl Inference {
         &self.engine.limits
     }
 
-    /// Jobs queued or running now.
-    pub fn pending(&self) -> usize {
-        self.pending.load(Ordering::Relaxed)
-    }
-
     /// Runs `f` on a worker by `deadline`. A full queue is [`Error::Overloaded`] at once; a
     /// job still waiting at its deadline is dropped unrun; a panic in `f` is
     /// [`Error::Internal`] for this job only.
@@ -169,13 +161,13 @@ impl Inference {
     {
         let (tx, rx) = tokio::sync::oneshot::channel::<Result<T>>();
         let enqueued = Instant::now();
-        let abandoned = Arc::new(AtomicBool::new(false));
-        let (pending, average_us, metrics, gone) = (self.pending.clone(), self.average_us.clone(), self.metrics.clone(), abandoned.clone());
+        let (average_us, metrics) = (self.average_us.clone(), self.metrics.clone());
         let job: Job = Box::new(move |engine: &Engine| {
             let waited = enqueued.elapsed();
             metrics.observe_stage("queue", waited);
             metrics.queue_depth.dec();
-            let result = if gone.load(Ordering::Relaxed) || tx.is_closed() {
+            // A closed channel: the caller gave up (its deadline passed or it went away).
+            let result = if tx.is_closed() {
                 None
             } else if Instant::now() >= deadline {
                 Some(Err(Error::DeadlineExceeded(format!("the request waited {:.0} ms in the queue, past its deadline", waited.as_secs_f64() * 1e3))))
@@ -197,7 +189,6 @@ impl Inference {
                 average_us.store((old * 7 + us) / 8, Ordering::Relaxed);
                 Some(r)
             };
-            pending.fetch_sub(1, Ordering::Relaxed);
             if let Some(r) = result {
                 let _ = tx.send(r);
             }
@@ -206,17 +197,14 @@ impl Inference {
         let Some(sender) = sender else {
             return Err(Error::Unavailable("the server is shutting down".into()));
         };
-        self.pending.fetch_add(1, Ordering::Relaxed);
         self.metrics.queue_depth.inc();
         match sender.try_send(job) {
             Ok(()) => {}
             Err(TrySendError::Full(_)) => {
-                self.pending.fetch_sub(1, Ordering::Relaxed);
                 self.metrics.queue_depth.dec();
                 return Err(self.overloaded());
             }
             Err(TrySendError::Disconnected(_)) => {
-                self.pending.fetch_sub(1, Ordering::Relaxed);
                 self.metrics.queue_depth.dec();
                 return Err(Error::Unavailable("the server is shutting down".into()));
             }
@@ -225,13 +213,10 @@ impl Inference {
         match timeout {
             Ok(Ok(result)) => result,
             Ok(Err(_)) => Err(Error::Internal("the worker dropped the request".into())),
-            Err(_) => {
-                abandoned.store(true, Ordering::Relaxed);
-                Err(Error::DeadlineExceeded(format!(
-                    "no result within {:.0} ms",
-                    deadline.saturating_duration_since(enqueued).as_secs_f64() * 1e3
-                )))
-            }
+            Err(_) => Err(Error::DeadlineExceeded(format!(
+                "no result within {:.0} ms",
+                deadline.saturating_duration_since(enqueued).as_secs_f64() * 1e3
+            ))),
         }
     }
 
@@ -293,7 +278,8 @@ pub fn estimate_job<R>(
     parse: impl FnOnce() -> Result<super::convert::EstimateInput>,
     respond: impl FnOnce(&Estimated) -> Result<R>,
 ) -> Result<R> {
-    use super::convert::{ServiceTimings, encode_results, ms_since, prepare};
+    use super::convert::{ServiceTimings, encode_results, prepare};
+    use crate::pipeline::ms_since;
     let started = Instant::now();
     let mut timings = ServiceTimings { queue_ms: ctx.queue_ms, ..ServiceTimings::default() };
     let mut prepared = prepare(parse()?, &engine.limits)?;

@@ -9,10 +9,9 @@ use std::collections::VecDeque;
 use super::Limits;
 use super::convert::{EncodedTarget, FlowChoice, FrameInput, OutputSpec, decode_frame, encode_results};
 use super::metrics::Metrics;
-use super::service::{Engine, JobContext};
+use super::service::Engine;
 use crate::camera::centre;
 use crate::error::{Error, Result};
-use crate::flow::supplied::SuppliedFlows;
 use crate::pipeline::{self, Frame, Options, Request, TargetResult};
 use crate::select::select_sources;
 
@@ -70,18 +69,6 @@ impl TrackWindow {
         }
     }
 
-    pub fn len(&self) -> usize {
-        self.frames.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.frames.is_empty()
-    }
-
-    pub fn bytes(&self) -> usize {
-        self.bytes
-    }
-
     fn step(&self, outcome: TrackOutcome) -> TrackStep {
         TrackStep { outcome, window_frames: self.frames.len(), window_bytes: self.bytes }
     }
@@ -92,7 +79,7 @@ impl TrackWindow {
 
     /// Adds frame number `sequence` of the stream and estimates its depth when it has a
     /// source. Bad input is a skip; only a failure of the server is an error.
-    pub fn push(&mut self, engine: &Engine, sequence: u64, input: Result<FrameInput>, _ctx: JobContext, metrics: &Metrics) -> Result<TrackStep> {
+    pub fn push(&mut self, engine: &Engine, sequence: u64, input: Result<FrameInput>, metrics: &Metrics) -> Result<TrackStep> {
         let started = std::time::Instant::now();
         let decoded = input.and_then(|f| decode_frame(sequence as usize, &f, None, &engine.limits));
         let frame = match decoded {
@@ -135,10 +122,9 @@ impl TrackWindow {
             Ok(e) => e,
             Err(e) => return Ok(self.skip(SkipKind::InvalidFrame, e.to_string())),
         };
-        let flows = SuppliedFlows { flows: Default::default(), fallback: Some(estimator) };
         let external = Default::default();
         let request = Request { frames, targets: Some(&[target]), options: &self.options, external: &external };
-        let mut results = match pipeline::estimate(&request, &flows, &engine.fusions) {
+        let mut results = match pipeline::estimate(&request, estimator, &engine.fusions) {
             Ok(r) => r,
             Err(e @ Error::InvalidInput { .. }) => return Ok(self.skip(SkipKind::InvalidFrame, e.to_string())),
             Err(e) => return Err(e),

@@ -21,7 +21,7 @@ use std::path::Path;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::median;
+use super::{median, medians};
 use crate::camera::{Intrinsics, centre, relative_pose, rotation_error_deg, translation_direction_error_deg};
 use crate::error::Result;
 use crate::eval::datasets::{Sequence, StereoPair, kitti_odometry, kitti_stereo, middlebury_stereo, seven_scenes};
@@ -63,7 +63,8 @@ fn abs_rel(pred: &ScalarMap, gt: &ScalarMap, keep: impl Fn(usize) -> bool) -> (f
         return (f64::NAN, f64::NAN, 0);
     }
     let rel = |scale: f64| pairs.iter().map(|(p, g)| (p * scale - g).abs() / g).sum::<f64>() / pairs.len() as f64;
-    let scale = median(&pairs.iter().map(|p| p.1).collect::<Vec<_>>()) / median(&pairs.iter().map(|p| p.0).collect::<Vec<_>>());
+    let (pred_median, gt_median) = medians(&pairs);
+    let scale = gt_median / pred_median;
     (rel(1.0), rel(scale), pairs.len())
 }
 
@@ -146,10 +147,10 @@ pub fn video_pairs(sequence: &Sequence, targets: std::ops::Range<usize>, step: u
 }
 
 /// The frames `pairs` use, and the pairs renumbered into them.
-fn used_frames(sequence: &Sequence, pairs: &[(usize, usize)]) -> (Sequence, Vec<(usize, usize)>) {
+pub(super) fn used_frames(sequence: &Sequence, pairs: &[(usize, usize)]) -> (Sequence, Vec<(usize, usize)>) {
     let used: std::collections::BTreeSet<usize> = pairs.iter().flat_map(|&(t, s)| [t, s]).collect();
     let at: std::collections::BTreeMap<usize, usize> = used.iter().enumerate().map(|(i, &f)| (f, i)).collect();
-    let subset = Sequence { frames: used.iter().map(|&f| sequence.frames[f].clone()).collect(), ..sequence.clone() };
+    let subset = Sequence { frames: used.iter().map(|&f| sequence.frames[f].clone()).collect(), scene: sequence.scene, max_depth_m: sequence.max_depth_m };
     (subset, pairs.iter().map(|&(t, s)| (at[&t], at[&s])).collect())
 }
 
@@ -230,7 +231,7 @@ pub fn video_criteria(ours: f64, dis: Option<f64>) -> Vec<DepthCriterion> {
 }
 
 fn refine_medians(r: &RefineScore) -> (f64, f64) {
-    (median(&r.errors.iter().map(|e| e.0).collect::<Vec<_>>()), median(&r.errors.iter().map(|e| e.1).collect::<Vec<_>>()))
+    medians(&r.errors)
 }
 
 /// Median over pixels of the end-point distance between two flows of the same size.
@@ -291,9 +292,8 @@ pub fn run_with(data_root: &Path, flow: &dyn FlowEstimator, threads: usize, opti
             flow.estimate(&frames[t].image, &frames[s].image, Some(&prior))
         })
         .collect::<Result<_>>()?;
-    let summary = |per_pair: &[(f64, f64)]| (median(&per_pair.iter().map(|p| p.0).collect::<Vec<_>>()), median(&per_pair.iter().map(|p| p.1).collect::<Vec<_>>()));
     let ours_pairs = score_video_pairs(&sequence, &frames, &pairs, &ours)?;
-    let (ours_err, ours_cov) = summary(&ours_pairs);
+    let (ours_err, ours_cov) = medians(&ours_pairs);
     let _ = writeln!(
         out,
         "\n## 7-Scenes redkitchen 200-299 (every 5th frame a target, sources at T = 0.12 m among all frames, GT poses)\n\n\
@@ -309,7 +309,7 @@ pub fn run_with(data_root: &Path, flow: &dyn FlowEstimator, threads: usize, opti
         Ok(runs) => {
             let flows: Vec<FlowField> = runs.into_iter().filter_map(|mut r| r.remove("medium").map(|f| f.0)).collect();
             let dis_pairs = score_video_pairs(&sequence, &frames, &pairs, &flows)?;
-            let (dis_err, dis_cov) = summary(&dis_pairs);
+            let (dis_err, dis_cov) = medians(&dis_pairs);
             let _ = writeln!(out, "| OpenCV DIS MEDIUM (no prior) | {} | {dis_err:.4} | {:.1}% |", pairs.len(), 100.0 * dis_cov);
             let _ = writeln!(out, "\nratio built-in / DIS MEDIUM: {:.3}", ours_err / dis_err);
             Some((dis_err, dis_pairs, flows))

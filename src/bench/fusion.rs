@@ -32,14 +32,14 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::error::Result;
 use crate::eval::datasets::{Sequence, icl_nuim, seven_scenes};
-use crate::eval::fusion_data::{PoseNoise, perturb_frames};
+use crate::eval::fusion_data::{PoseNoise, estimate_one, perturb_frames};
 use crate::eval::metrics::{EvalSettings, Report, image_report, mean_report};
 use crate::flow::{FlowEstimator, FlowProvider, PosePrior};
 use crate::fusion::classical::ClassicalFusion;
 use crate::fusion::onnx::OnnxFusion;
 use crate::fusion::{BestProposal, Fusion, Fusions, FusionMode};
 use crate::grid::{FlowField, Grid, ScalarMap};
-use crate::pipeline::{ExternalProposal, Frame, Options, Request, estimate};
+use crate::pipeline::{ExternalProposal, Frame, Options};
 use crate::proposal::Proposal;
 use crate::refine::RefineOptions;
 
@@ -145,13 +145,7 @@ fn evaluate(sequence: &Sequence, step: usize, flow: &dyn FlowEstimator, network:
         let run = |refine: bool, rotation_prior_deg: Option<f64>| -> Result<Option<Vec<Proposal>>> {
             let refine_options = RefineOptions { rotation_prior_deg, ..RefineOptions::default() };
             let options = Options { scene: sequence.scene, refine, refine_options, fusion: Some(FusionMode::None), ..Options::default() };
-            let external = Default::default();
-            let request = Request { frames: &noisy, targets: Some(&[t]), options: &options, external: &external };
-            match estimate(&request, &flows, &none) {
-                Ok(mut r) => Ok(Some(r.remove(0).slots)),
-                Err(crate::Error::InvalidInput { message, .. }) if message.contains("has no source") => Ok(None),
-                Err(e) => Err(e),
-            }
+            Ok(estimate_one(&noisy, t, &options, &flows, &none)?.map(|r| r.slots))
         };
         let Some(slots) = run(true, Some(NOISE.rotation_deg))? else { continue };
         let image = &frames[t].image;

@@ -19,3 +19,8 @@ pub fn median(values: &[f64]) -> f64 {
     }
     if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
 }
+
+/// The medians of the first and of the second members of a list of pairs.
+pub fn medians(values: &[(f64, f64)]) -> (f64, f64) {
+    (median(&values.iter().map(|v| v.0).collect::<Vec<_>>()), median(&values.iter().map(|v| v.1).collect::<Vec<_>>()))
+}

@@ -15,8 +15,8 @@ use std::path::Path;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::depth::{median_relative_error, video_pairs};
-use super::median;
+use super::depth::{median_relative_error, used_frames, video_pairs};
+use super::{median, medians};
 use crate::camera::relative_pose;
 use crate::error::Result;
 use crate::eval::datasets::seven_scenes;
@@ -28,8 +28,11 @@ use crate::refine::{ROTATION_PRIOR_WEIGHT, RefineOptions, refine_pose};
 /// Widths (degrees) of the rotation priors compared.
 const PRIOR_DEG: [f64; 5] = [2.0, 1.4, 1.0, 0.7, 0.5];
 
-/// The report for the frame ranges `ranges` of redkitchen under `noise`.
-pub fn run(data_root: &Path, flow: &dyn FlowEstimator, noise: PoseNoise, ranges: &[std::ops::Range<usize>]) -> Result<String> {
+/// The frame ranges of the table's columns: the training frames, then the held-out ones.
+const RANGES: [std::ops::Range<usize>; 2] = [0..200, 200..300];
+
+/// The report for redkitchen under `noise`.
+pub fn run(data_root: &Path, flow: &dyn FlowEstimator, noise: PoseNoise) -> Result<String> {
     let root = data_root.join("seven_scenes/redkitchen");
     if !root.is_dir() {
         return Ok(format!("refinement benchmark data not found under {}: skipped\n", data_root.display()));
@@ -46,17 +49,22 @@ pub fn run(data_root: &Path, flow: &dyn FlowEstimator, noise: PoseNoise, ranges:
     );
     let mut header = String::from("| row |");
     let mut columns: Vec<Vec<String>> = vec![Vec::new(); rows.len()];
-    for range in ranges {
-        let pairs = video_pairs(&all, range.clone(), 5, all.scene.min_baseline_m());
+    for range in RANGES {
+        let (sequence, pairs) = used_frames(&all, &video_pairs(&all, range.clone(), 5, all.scene.min_baseline_m()));
+        let frames = sequence.frames.iter().map(|f| f.load()).collect::<Result<Vec<_>>>()?;
+        let mut truths = std::collections::BTreeMap::new();
         let mut rng = ChaCha8Rng::seed_from_u64(7);
         let mut errors: Vec<Vec<(f64, f64)>> = vec![Vec::new(); rows.len()];
         for &(t, s) in &pairs {
-            let (tf, sf) = (all.frames[t].load()?, all.frames[s].load()?);
+            let (tf, sf) = (&frames[t], &frames[s]);
             let truth = relative_pose(&tf.c2w, &sf.c2w);
             let initial = relative_pose(&tf.c2w, &noise.apply(&sf.c2w, true, &mut rng));
+            if !truths.contains_key(&t) {
+                truths.insert(t, sequence.frames[t].ground_truth(tf.image.width, tf.image.height)?);
+            }
+            let Some(gt) = &truths[&t] else { continue };
             let prior = PosePrior { k_target: tf.intrinsics, k_source: sf.intrinsics, t_ts: initial };
             let field = flow.estimate(&tf.image, &sf.image, Some(&prior))?;
-            let Some(gt) = all.frames[t].ground_truth(tf.image.width, tf.image.height)? else { continue };
             let sigma = default_sigma(tf.image.width);
             let refined = |rotation_prior_deg: Option<f64>| {
                 let options = RefineOptions { rotation_prior_deg, ..RefineOptions::default() };
@@ -68,27 +76,26 @@ pub fn run(data_root: &Path, flow: &dyn FlowEstimator, noise: PoseNoise, ranges:
             }
             for (k, pose) in poses.iter().enumerate() {
                 let p = flow_to_depth(&field, &TwoView { k_target: &tf.intrinsics, k_source: &sf.intrinsics, t_ts: pose }, sigma);
-                let metric = median_relative_error(&p, &gt, all.max_depth_m, 1.0).0;
-                let scaled = median_relative_error(&p, &gt, all.max_depth_m, median_scale(&p.depth.data, &gt.data, all.max_depth_m)).0;
+                let metric = median_relative_error(&p, gt, all.max_depth_m, 1.0).0;
+                let scaled = median_relative_error(&p, gt, all.max_depth_m, median_scale(&p.depth.data, &gt.data, all.max_depth_m)).0;
                 errors[k].push((metric, scaled));
             }
         }
         let _ = write!(header, " frames {}-{} ({} pairs) |", range.start, range.end - 1, pairs.len());
         for (k, e) in errors.iter().enumerate() {
-            let pick = |f: fn(&(f64, f64)) -> f64| median(&e.iter().map(f).collect::<Vec<_>>());
-            columns[k].push(format!("{:.4} / {:.4}", pick(|e| e.0), pick(|e| e.1)));
+            let (metric, scaled) = medians(e);
+            columns[k].push(format!("{metric:.4} / {scaled:.4}"));
         }
     }
-    let _ = writeln!(out, "{header}\n|---|{}", "---|".repeat(ranges.len()));
+    let _ = writeln!(out, "{header}\n|---|{}", "---|".repeat(RANGES.len()));
     for (row, cells) in rows.iter().zip(&columns) {
         let _ = writeln!(out, "| {row} | {} |", cells.join(" | "));
     }
     Ok(out)
 }
 
-/// Median of gt / pred over the pixels that have both (1 where none).
+/// Median of gt / pred over the pixels that have both (only used where some have: a
+/// proposal without depth scores 1 whatever its scale).
 fn median_scale(pred: &[f32], gt: &[f32], max_depth_m: f64) -> f64 {
-    let ratios: Vec<f64> =
-        pred.iter().zip(gt).filter(|(p, g)| **p > 0.0 && **g > 0.0 && (**g as f64) < max_depth_m).map(|(p, g)| (*g / *p) as f64).collect();
-    if ratios.is_empty() { 1.0 } else { median(&ratios) }
+    median(&pred.iter().zip(gt).filter(|(p, g)| **p > 0.0 && **g > 0.0 && (**g as f64) < max_depth_m).map(|(p, g)| (*g / *p) as f64).collect::<Vec<_>>())
 }

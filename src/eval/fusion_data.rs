@@ -23,7 +23,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use super::datasets::Sequence;
-use crate::camera::{Intrinsics, Pose};
+use crate::camera::{Intrinsics, Pose, centre};
 use crate::error::{Error, Result};
 use crate::flow::FlowProvider;
 use crate::fusion::{Fusions, FusionMode, SLOTS};
@@ -31,7 +31,7 @@ use crate::grid::{Grid, ScalarMap};
 use crate::io::{image::encode_png_rgb, npy::encode_npy_map};
 use crate::pipeline::{Frame, Options, Request, TargetResult, estimate};
 use crate::refine::RefineOptions;
-use crate::select::ScenePreset;
+use crate::select::{ScenePreset, select_sources};
 use crate::synthetic::Scene;
 
 /// Random pose noise: each source camera's c2w is moved by a rotation of up to
@@ -139,14 +139,14 @@ impl ExportSettings<'_> {
 }
 
 /// Runs the pipeline for target `t` alone; `None` when the target has no source.
-fn estimate_one(frames: &[Frame], t: usize, options: &Options, flows: &dyn FlowProvider, fusions: &Fusions) -> Result<Option<TargetResult>> {
+pub(crate) fn estimate_one(frames: &[Frame], t: usize, options: &Options, flows: &dyn FlowProvider, fusions: &Fusions) -> Result<Option<TargetResult>> {
+    let centres: Vec<_> = frames.iter().map(|f| centre(&f.c2w)).collect();
+    if select_sources(&centres, t, options.threshold_m()).is_empty() {
+        return Ok(None);
+    }
     let external = Default::default();
     let request = Request { frames, targets: Some(&[t]), options, external: &external };
-    match estimate(&request, flows, fusions) {
-        Ok(mut r) => Ok(Some(r.remove(0))),
-        Err(Error::InvalidInput { message, .. }) if message.contains("has no source") => Ok(None),
-        Err(e) => Err(e),
-    }
+    Ok(Some(estimate(&request, flows, fusions)?.remove(0)))
 }
 
 /// Runs the pipeline on `targets` of a dataset sequence (sources among all its frames) and
@@ -158,9 +158,9 @@ fn export_sequence(out: &Path, id: &str, label: &str, sequence: &Sequence, targe
     let fusions = Fusions::new(None);
     for &t in targets {
         let noisy = perturb_frames(&frames, t, &settings.noise, false, &mut rng);
-        let Some(result) = estimate_one(&noisy, t, &options, settings.flows, &fusions)? else { continue };
         let frame = &frames[t];
         let Some(gt) = sequence.frames[t].ground_truth(frame.image.width, frame.image.height)? else { continue };
+        let Some(result) = estimate_one(&noisy, t, &options, settings.flows, &fusions)? else { continue };
         let id = format!("{id}_{}", frame.name);
         let meta = serde_json::json!({
             "source": label, "frame": frame.name, "pose_noise": settings.noise, "refine_options": settings.refine,

@@ -139,14 +139,8 @@ pub fn panel(heading: &str, image: &RgbImage, gt: &ScalarMap, pred: &ScalarMap, 
     let tile_w = 560usize.min(image.width.max(1));
     let tile_h = (image.height * tile_w / image.width.max(1)).max(1);
     let (near, far) = depth_range(gt, pred);
-    let shrink_rgb = |img: &RgbImage| {
-        if img.width == tile_w && img.height == tile_h {
-            return img.clone();
-        }
-        let f = |c: usize| crate::grid::resize_bilinear(&img.data.iter().map(|p| f32::from(p[c])).collect::<Vec<_>>(), img.width, img.height, tile_w, tile_h);
-        let planes = [f(0), f(1), f(2)];
-        Grid { width: tile_w, height: tile_h, data: (0..tile_w * tile_h).map(|i| std::array::from_fn(|c| planes[c][i].round().clamp(0.0, 255.0) as u8)).collect() }
-    };
+    let shrink_rgb =
+        |img: &RgbImage| if (img.width, img.height) == (tile_w, tile_h) { img.clone() } else { super::datasets::resize_rgb(img, tile_w, tile_h) };
     let small = |m: &ScalarMap| resize_nearest(m, tile_w, tile_h);
     let tiles = vec![
         Tile { title: "target image".into(), image: shrink_rgb(image), bar: None },

@@ -111,14 +111,12 @@ fn provenance(run: &RunRecord) -> String {
     s
 }
 
-fn markdown(record: &ConfigRecord, run: &RunRecord, agg: &Aggregate) -> String {
-    let mut s = String::new();
-    let _ = writeln!(s, "# flowdepth eval: {} `{}`\n", record.format.as_str(), record.root);
-    let _ = writeln!(
-        s,
-        "flow `{}`, fusion `{}`, pose refinement {}, pose noise {} deg / {} m, depth cap {} m, crop {}; {} targets{}.\n",
-        record.flow,
-        record.fusion,
+/// The run's settings as one sentence; `code` formats the flow and fusion names.
+fn settings(record: &ConfigRecord, run: &RunRecord, code: impl Fn(&str) -> String) -> String {
+    format!(
+        "flow {}, fusion {}, pose refinement {}, pose noise {} deg / {} m, depth cap {} m, crop {}; {} targets{}.",
+        code(&record.flow),
+        code(&record.fusion),
         if record.options.refine { "on" } else { "off" },
         record.pose_noise[0],
         record.pose_noise[1],
@@ -126,7 +124,13 @@ fn markdown(record: &ConfigRecord, run: &RunRecord, agg: &Aggregate) -> String {
         record.crop,
         record.targets,
         provenance(run),
-    );
+    )
+}
+
+fn markdown(record: &ConfigRecord, run: &RunRecord, agg: &Aggregate) -> String {
+    let mut s = String::new();
+    let _ = writeln!(s, "# flowdepth eval: {} `{}`\n", record.format.as_str(), record.root);
+    let _ = writeln!(s, "{}\n", settings(record, run, |t| format!("`{t}`")));
     let f = &agg.frames;
     let _ = writeln!(
         s,
@@ -189,19 +193,7 @@ tr.failed td {{ background: #fdd; }} tr.skipped td {{ color: #888; }}
         html_escape(&title),
         html_escape(&title)
     );
-    let _ = write!(
-        s,
-        "<p>flow <code>{}</code>, fusion <code>{}</code>, pose refinement {}, pose noise {} deg / {} m, depth cap {} m, crop {}, {} targets{}.</p>\n",
-        html_escape(&record.flow),
-        html_escape(&record.fusion),
-        if record.options.refine { "on" } else { "off" },
-        record.pose_noise[0],
-        record.pose_noise[1],
-        record.max_depth,
-        record.crop,
-        record.targets,
-        provenance(run)
-    );
+    let _ = writeln!(s, "<p>{}</p>", settings(record, run, |t| format!("<code>{}</code>", html_escape(t))));
     let f = &agg.frames;
     let _ = write!(
         s,

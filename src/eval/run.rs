@@ -31,7 +31,7 @@ use crate::flow::FlowProvider;
 use crate::fusion::Fusions;
 use crate::grid::{RgbImage, ScalarMap};
 use crate::io::npy::write_npy_map;
-use crate::pipeline::{self, Frame, Options, Request};
+use crate::pipeline::{self, Frame, Options, Request, ms_since};
 use crate::select::select_sources;
 
 /// A dataset layout `flowdepth eval` reads (see [`datasets`]).
@@ -375,10 +375,6 @@ impl ImageCache {
     }
 }
 
-fn ms(since: Instant) -> f64 {
-    since.elapsed().as_secs_f64() * 1e3
-}
-
 /// Per-target seed: the same whatever the shard.
 fn target_seed(seed: u64, sequence: usize, index: usize) -> u64 {
     seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ ((sequence as u64) << 40) ^ index as u64
@@ -417,7 +413,6 @@ struct Runner<'a> {
     flows: &'a dyn FlowProvider,
     fusions: &'a Fusions,
     cache: ImageCache,
-    external: BTreeMap<usize, Vec<pipeline::ExternalProposal>>,
 }
 
 impl Runner<'_> {
@@ -450,7 +445,7 @@ impl Runner<'_> {
             row.status = Status::Failed;
             row.message = Some(e.to_string());
         }
-        row.timing_ms.total = ms(started);
+        row.timing_ms.total = ms_since(started);
         row
     }
 
@@ -483,11 +478,12 @@ impl Runner<'_> {
         let target_in_window = usize::from(sources.back.is_some());
         let (w, h) = (window[target_in_window].image.width, window[target_in_window].image.height);
         let gt = seq.frames[i].ground_truth(w, h)?;
-        row.timing_ms.load = ms(clock);
+        row.timing_ms.load = ms_since(clock);
         let clock = Instant::now();
-        let request = Request { frames: &window, targets: Some(&[target_in_window]), options: &config.options, external: &self.external };
+        let external = BTreeMap::new();
+        let request = Request { frames: &window, targets: Some(&[target_in_window]), options: &config.options, external: &external };
         let result = pipeline::estimate(&request, self.flows, self.fusions)?.remove(0);
-        row.timing_ms.pipeline = ms(clock);
+        row.timing_ms.pipeline = ms_since(clock);
         let t = result.timings;
         (row.timing_ms.flow, row.timing_ms.refine, row.timing_ms.proposal, row.timing_ms.fusion) = (t.flow_ms, t.refine_ms, t.proposal_ms, t.fusion_ms);
         row.sources = result.sources.iter().map(|s| window[s.index].name.clone()).collect();
@@ -522,7 +518,7 @@ impl Runner<'_> {
                 row.message = Some("the frame has no ground-truth depth".into());
             }
         }
-        row.timing_ms.eval = ms(clock);
+        row.timing_ms.eval = ms_since(clock);
         let clock = Instant::now();
         let stem = file_stem(&row.id);
         let write = |dir: &str, map: &ScalarMap| -> Result<String> {
@@ -536,7 +532,7 @@ impl Runner<'_> {
         if let Some(gt) = &gt {
             row.files.gt = Some(write("gt", gt)?);
         }
-        row.timing_ms.write = ms(clock);
+        row.timing_ms.write = ms_since(clock);
         Ok(())
     }
 }
@@ -589,7 +585,7 @@ pub fn run(config: &EvalConfig, flows: &dyn FlowProvider, fusions: &Fusions) -> 
         let d = config.out.join(dir);
         std::fs::create_dir_all(&d).map_err(|e| Error::file(&d, e))?;
     }
-    let mut runner = Runner { config, dataset: &dataset, flows, fusions, cache: ImageCache { map: HashMap::new(), order: VecDeque::new() }, external: BTreeMap::new() };
+    let mut runner = Runner { config, dataset: &dataset, flows, fusions, cache: ImageCache { map: HashMap::new(), order: VecDeque::new() } };
     let mut progress = Progress::new(range.len() as u64, config.progress);
     let mut rows = Vec::with_capacity(range.len());
     for order in range {

@@ -19,11 +19,6 @@ pub struct FlowDir {
     pub dir: PathBuf,
 }
 
-/// "no flow for A -> B": what a supplied-flow provider without a fallback says.
-fn missing(frames: &[Frame], target: usize, source: usize, expected: &str) -> String {
-    format!("no flow for {} -> {}: expected {expected}", frames[target].name, frames[source].name)
-}
-
 impl FlowProvider for FlowDir {
     fn flow(&self, frames: &[Frame], target: usize, source: usize, _prior: &PosePrior) -> Result<FlowField> {
         let stem = format!("{}_{}", frames[target].name, frames[source].name);
@@ -32,25 +27,27 @@ impl FlowProvider for FlowDir {
             Some(path) => read_flow(path),
             None => Err(Error::file(
                 self.dir.join(&stem),
-                missing(frames, target, source, &format!("{stem}.flo, {stem}.npy or {stem}.png in this folder")),
+                format!(
+                    "no flow for {} -> {}: expected {stem}.flo, {stem}.npy or {stem}.png in this folder",
+                    frames[target].name, frames[source].name
+                ),
             )),
         }
     }
 }
 
 /// Client-supplied flows in memory, by (target, source) frame index; pairs without one
-/// go to `fallback` (the server's estimator), or are an error naming the pair without it.
+/// go to `fallback` (the server's estimator).
 pub struct SuppliedFlows<'a> {
     pub flows: BTreeMap<(usize, usize), FlowField>,
-    pub fallback: Option<&'a dyn FlowProvider>,
+    pub fallback: &'a dyn FlowProvider,
 }
 
 impl FlowProvider for SuppliedFlows<'_> {
     fn flow(&self, frames: &[Frame], target: usize, source: usize, prior: &PosePrior) -> Result<FlowField> {
-        match (self.flows.get(&(target, source)), self.fallback) {
-            (Some(flow), _) => Ok(flow.clone()),
-            (None, Some(fallback)) => fallback.flow(frames, target, source, prior),
-            (None, None) => Err(Error::invalid("flows", missing(frames, target, source, &format!("a supplied flow with target {target} and source {source}")))),
+        match self.flows.get(&(target, source)) {
+            Some(flow) => Ok(flow.clone()),
+            None => self.fallback.flow(frames, target, source, prior),
         }
     }
 }
