@@ -83,57 +83,57 @@ pub struct RefinementSummary {
 
 /// The JSON summary of a window's results.
 pub fn summarize<'a>(frames: &[Frame], results: &[TargetResult], options: &'a Options, outputs: &OutputOptions) -> Summary<'a> {
-    let targets = results
-        .iter()
-        .map(|r| {
-            let name = frames[r.index].name.clone();
-            let covered = r.depth.data.iter().filter(|&&d| d > 0.0).count();
-            TargetSummary {
-                files: TargetFiles {
-                    depth: format!("{name}.depth.npy"),
-                    confidence: format!("{name}.conf.npy"),
-                    viz: format!("{name}.viz.png"),
-                    slots: if outputs.dump_proposals {
-                        (0..r.slots.len()).map(|k| [format!("{name}.slot{k}.depth.npy"), format!("{name}.slot{k}.conf.npy")]).collect()
-                    } else {
-                        Vec::new()
-                    },
-                },
-                name,
-                index: r.index,
-                width: r.depth.width,
-                height: r.depth.height,
-                sigma: r.sigma,
-                fusion: r.fusion,
-                coverage: covered as f64 / r.depth.len().max(1) as f64,
-                sources: r
-                    .sources
-                    .iter()
-                    .map(|s| SourceSummary {
-                        name: frames[s.index].name.clone(),
-                        index: s.index,
-                        direction: s.direction,
-                        baseline_m: s.baseline_m,
-                        t_ts_initial: pose_to_rows(&s.t_ts_initial),
-                        t_ts_used: pose_to_rows(&s.t_ts),
-                        refinement: s.refinement.map(|f| RefinementSummary {
-                            objective_before: f.objective_before,
-                            objective_after: f.objective_after,
-                            iterations: f.iterations,
-                            evaluations: f.evaluations,
-                            rounds: f.rounds,
-                            sampled_pixels: f.sampled_pixels,
-                            rotation_change_deg: crate::camera::rotation_error_deg(&s.t_ts_initial, &s.t_ts),
-                            translation_direction_change_deg: crate::camera::translation_direction_error_deg(&s.t_ts_initial, &s.t_ts),
-                        }),
-                        valid_fraction: s.valid_fraction,
-                    })
-                    .collect(),
-                timings: r.timings,
-            }
-        })
-        .collect();
+    let targets = results.iter().map(|r| target_summary(r, |i| frames[i].name.clone(), outputs)).collect();
     Summary { flowdepth_version: env!("CARGO_PKG_VERSION"), options, min_baseline_m: options.threshold_m(), targets }
+}
+
+/// The summary of one target; `name_of` gives a window frame's name by index.
+pub fn target_summary(r: &TargetResult, name_of: impl Fn(usize) -> String, outputs: &OutputOptions) -> TargetSummary {
+    let name = name_of(r.index);
+    let covered = r.depth.data.iter().filter(|&&d| d > 0.0).count();
+    TargetSummary {
+        files: TargetFiles {
+            depth: format!("{name}.depth.npy"),
+            confidence: format!("{name}.conf.npy"),
+            viz: format!("{name}.viz.png"),
+            slots: if outputs.dump_proposals {
+                (0..r.slots.len()).map(|k| [format!("{name}.slot{k}.depth.npy"), format!("{name}.slot{k}.conf.npy")]).collect()
+            } else {
+                Vec::new()
+            },
+        },
+        name,
+        index: r.index,
+        width: r.depth.width,
+        height: r.depth.height,
+        sigma: r.sigma,
+        fusion: r.fusion,
+        coverage: covered as f64 / r.depth.len().max(1) as f64,
+        sources: r
+            .sources
+            .iter()
+            .map(|s| SourceSummary {
+                name: name_of(s.index),
+                index: s.index,
+                direction: s.direction,
+                baseline_m: s.baseline_m,
+                t_ts_initial: pose_to_rows(&s.t_ts_initial),
+                t_ts_used: pose_to_rows(&s.t_ts),
+                refinement: s.refinement.map(|f| RefinementSummary {
+                    objective_before: f.objective_before,
+                    objective_after: f.objective_after,
+                    iterations: f.iterations,
+                    evaluations: f.evaluations,
+                    rounds: f.rounds,
+                    sampled_pixels: f.sampled_pixels,
+                    rotation_change_deg: crate::camera::rotation_error_deg(&s.t_ts_initial, &s.t_ts),
+                    translation_direction_change_deg: crate::camera::translation_direction_error_deg(&s.t_ts_initial, &s.t_ts),
+                }),
+                valid_fraction: s.valid_fraction,
+            })
+            .collect(),
+        timings: r.timings,
+    }
 }
 
 /// Writes every output file of `results` into `dir` (created if needed), all or nothing.

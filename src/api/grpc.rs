@@ -19,11 +19,12 @@ use super::pb;
 use super::server::AppState;
 use super::service::estimate_job;
 use super::track::{SkipKind, TrackOutcome, TrackWindow};
-use crate::camera::{Intrinsics, PoseConvention, pose_to_rows, rotation_error_deg, translation_direction_error_deg};
+use crate::camera::{Intrinsics, PoseConvention};
 use crate::error::{Error, Result};
 use crate::flow::builtin::Preset;
 use crate::fusion::FusionMode;
 use crate::pipeline::{Direction, Options, TargetResult};
+use crate::outputs::{OutputOptions, target_summary};
 use crate::refine::RefineOptions;
 use crate::select::ScenePreset;
 
@@ -198,28 +199,29 @@ fn fusion_mode(m: FusionMode) -> pb::FusionMode {
     }
 }
 
-/// One target's result as protobuf; `names` are the window's frame names.
+/// One target's result as protobuf (the fields of [`target_summary`], as the REST reply
+/// has them); `names` are the window's frame names.
 pub fn target_result(r: &TargetResult, e: &EncodedTarget, names: &[&str]) -> pb::TargetResult {
-    let covered = r.depth.data.iter().filter(|&&d| d > 0.0).count();
+    let t = target_summary(r, |i| names[i].to_string(), &OutputOptions::default());
     pb::TargetResult {
-        index: r.index as u32,
-        name: names[r.index].to_string(),
+        index: t.index as u32,
+        name: t.name,
         depth: Some(dense_map(&e.depth)),
         confidence: Some(dense_map(&e.confidence)),
-        fusion: fusion_mode(r.fusion) as i32,
-        sources: r
+        fusion: fusion_mode(t.fusion) as i32,
+        sources: t
             .sources
-            .iter()
+            .into_iter()
             .map(|s| pb::SourceResult {
                 index: s.index as u32,
-                name: names[s.index].to_string(),
+                name: s.name,
                 direction: match s.direction {
                     Direction::Back => pb::Direction::Back,
                     Direction::Fwd => pb::Direction::Fwd,
                 } as i32,
                 baseline_m: s.baseline_m,
-                t_ts_initial: flat(pose_to_rows(&s.t_ts_initial)),
-                t_ts_used: flat(pose_to_rows(&s.t_ts)),
+                t_ts_initial: flat(s.t_ts_initial),
+                t_ts_used: flat(s.t_ts_used),
                 refinement: s.refinement.map(|f| pb::Refinement {
                     objective_before: f.objective_before,
                     objective_after: f.objective_after,
@@ -227,20 +229,20 @@ pub fn target_result(r: &TargetResult, e: &EncodedTarget, names: &[&str]) -> pb:
                     evaluations: f.evaluations,
                     rounds: f.rounds as u32,
                     sampled_pixels: f.sampled_pixels as u32,
-                    rotation_change_deg: rotation_error_deg(&s.t_ts_initial, &s.t_ts),
-                    translation_direction_change_deg: translation_direction_error_deg(&s.t_ts_initial, &s.t_ts),
+                    rotation_change_deg: f.rotation_change_deg,
+                    translation_direction_change_deg: f.translation_direction_change_deg,
                 }),
                 valid_fraction: s.valid_fraction,
             })
             .collect(),
-        sigma: r.sigma,
-        coverage: covered as f64 / r.depth.len().max(1) as f64,
+        sigma: t.sigma,
+        coverage: t.coverage,
         timings: Some(pb::StageTimings {
-            flow_ms: r.timings.flow_ms,
-            refine_ms: r.timings.refine_ms,
-            proposal_ms: r.timings.proposal_ms,
-            fusion_ms: r.timings.fusion_ms,
-            total_ms: r.timings.total_ms,
+            flow_ms: t.timings.flow_ms,
+            refine_ms: t.timings.refine_ms,
+            proposal_ms: t.timings.proposal_ms,
+            fusion_ms: t.timings.fusion_ms,
+            total_ms: t.timings.total_ms,
             ..Default::default()
         }),
         viz_png: e.viz_png.clone().unwrap_or_default().into(),
