@@ -43,7 +43,7 @@ ENV FLOWDEPTH_LISTEN=0.0.0.0:8080 \
     FLOWDEPTH_ONNXRUNTIME_LIB=/opt/flowdepth/lib/libonnxruntime.so \
     FLOWDEPTH_FUSION_MODEL=/opt/flowdepth/models/fusion.onnx \
     FLOWDEPTH_LOG_FORMAT=json
-USER 10001:10001
+USER ${UID}:${UID}
 EXPOSE 8080
 # GET /healthz on the listening port with bash alone (the image has no curl or wget).
 HEALTHCHECK --interval=30s --timeout=5s --start-period=60s --retries=3 \

@@ -8,9 +8,6 @@ set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
 cd "$root"
 python="$root/.venv/bin/python"
-if [ ! -d clients/python/gen/flowdepth ]; then
-    "$python" -m grpc_tools.protoc -I proto --python_out=clients/python/gen --grpc_python_out=clients/python/gen proto/flowdepth/v1/flowdepth.proto
-fi
 bin="${FLOWDEPTH_BIN:-}"
 if [ -z "$bin" ]; then
     cargo build --locked --quiet --bin flowdepth
