@@ -80,6 +80,10 @@ enum Command {
         /// Random pose noise of the source frames, `DEG,M` (up to DEG degrees, M metres).
         #[arg(long, default_value = "1,0.05", value_parser = PoseNoise::parse)]
         pose_noise: PoseNoise,
+        /// The share of targets (0 to 1) whose sources are moved by exactly the maximum
+        /// noise, as the benches do; the others by magnitudes uniform up to it.
+        #[arg(long, default_value_t = 0.0, value_parser = parse_share)]
+        pose_noise_at_max: f64,
         /// Refine with a Gaussian prior on the rotation change of this standard deviation,
         /// degrees (default: no prior).
         #[arg(long)]
@@ -182,9 +186,9 @@ fn main() -> ExitCode {
         Command::Flow { a, b, out, viz, flow: args } => {
             args.estimator(threads).and_then(|e| flow(&a, &b, &out, viz.as_deref(), &e))
         }
-        Command::ExportFusionData { out, sources, pose_noise, rotation_prior_deg, seed, flow } => {
+        Command::ExportFusionData { out, sources, pose_noise, pose_noise_at_max, rotation_prior_deg, seed, flow } => {
             let refine = RefineOptions { rotation_prior_deg, ..RefineOptions::default() };
-            refine.validate().and_then(|()| flow.estimator(threads)).and_then(|e| export_fusion_data(&out, &sources, pose_noise, refine, seed, &e))
+            refine.validate().and_then(|()| flow.estimator(threads)).and_then(|e| export_fusion_data(&out, &sources, pose_noise, pose_noise_at_max, refine, seed, &e))
         }
         Command::Serve(args) => flowdepth::api::serve(args, threads),
         Command::Eval(cli) => flowdepth::eval::cli::main(&cli, threads),
@@ -242,7 +246,12 @@ fn flow(a: &Path, b: &Path, out: &Path, viz: Option<&Path>, estimator: &dyn Flow
     viz.map_or(Ok(()), |path| write_png_rgb(path, &flow_to_rgb(&field, None)))
 }
 
-fn export_fusion_data(out: &Path, specs: &[String], noise: PoseNoise, refine: RefineOptions, seed: u64, flows: &dyn FlowProvider) -> flowdepth::Result<()> {
+/// A share in 0..=1 (`--pose-noise-at-max`).
+fn parse_share(s: &str) -> Result<f64, String> {
+    s.trim().parse::<f64>().ok().filter(|v| (0.0..=1.0).contains(v)).ok_or_else(|| format!("{s:?} is not a number from 0 to 1"))
+}
+
+fn export_fusion_data(out: &Path, specs: &[String], noise: PoseNoise, at_max_share: f64, refine: RefineOptions, seed: u64, flows: &dyn FlowProvider) -> flowdepth::Result<()> {
     let bad = |spec: &str, why: &str| Error::invalid("--source", format!("{spec:?}: {why}"));
     let range = |spec: &str, r: &str| match Selection::parse_frames(r) {
         Ok(Selection::Frames { start, end }) => Ok(start..end),
@@ -278,7 +287,7 @@ fn export_fusion_data(out: &Path, specs: &[String], noise: PoseNoise, refine: Re
         .map(|(label, sequence, targets)| ExportSource::Sequence { label, sequence, targets: targets.clone() })
         .collect();
     sources.extend(synthetic.into_iter().map(|count| ExportSource::Synthetic { count }));
-    let settings = ExportSettings { flows, noise, seed, refine: Some(refine) };
+    let settings = ExportSettings { flows, noise, at_max_share, seed, refine: Some(refine) };
     let n = fusion_data::export(out, &sources, &settings)?;
     println!("wrote {n} samples to {}", out.display());
     Ok(())

@@ -12,11 +12,12 @@
 # 7-Scenes 200-299. The output is generated data: keep it out of the repository
 # (7-Scenes is licensed for non-commercial research use only).
 # Every real target is exported DRAWS times, each with its own draw of the pose noise;
-# the refinement uses a 1 deg rotation prior (the noise's rotation bound; see README
+# for a share AT_MAX of the targets every source moves by exactly 1 deg / 5 cm (the
+# benches' protocol), for the others by magnitudes uniform up to that; the refinement uses a 1 deg rotation prior (the noise's rotation bound; see README
 # "Pose refinement with a rotation prior"), as `bench fusion` does.
 # Environment: FLOWDEPTH_BIN (default: target/release/flowdepth), DATA (default
 # FLOWDEPTH_DATA, else ../shared/data),
-# SEED (1), SYNTHETIC (600 samples), DRAWS (2), THREADS (2).
+# SEED (1), SYNTHETIC (600 samples), DRAWS (3), AT_MAX (0.5), THREADS (2).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
@@ -25,7 +26,8 @@ data="${DATA:-${FLOWDEPTH_DATA:-../shared/data}}"
 seed="${SEED:-1}"
 threads="${THREADS:-2}"
 which="${1:-train}"
-draws="${DRAWS:-2}"
+draws="${DRAWS:-3}"
+at_max="${AT_MAX:-0.5}"
 repeat() { for _ in $(seq "$draws"); do printf -- '--source\n%s\n' "$@"; done; }
 case "$which" in
     train)
@@ -33,7 +35,7 @@ case "$which" in
         mapfile -t real < <(repeat "seven_scenes:$data/seven_scenes/redkitchen:0..200" \
             "icl_nuim:$data/icl_nuim_augmented/livingroom1_clean_micro:0..150")
         "$bin" export-fusion-data --out "$out" "${real[@]}" --source "synthetic:${SYNTHETIC:-600}" \
-            --pose-noise 1,0.05 --rotation-prior-deg 1 --seed "$seed" --threads "$threads"
+            --pose-noise 1,0.05 --pose-noise-at-max "$at_max" --rotation-prior-deg 1 --seed "$seed" --threads "$threads"
         ;;
     heldout)
         out="${2:-$root/out/fusion-data/heldout}"
@@ -48,9 +50,9 @@ case "$which" in
 esac
 # Provenance of the export: the binary and the source tree it was built from (the commit,
 # whether the tree differed from it, and a fingerprint of the working tree's src/).
-/usr/bin/env python3 - "$out" "$bin" "$which" "$seed" "${SYNTHETIC:-600}" "$draws" <<'PY'
+/usr/bin/env python3 - "$out" "$bin" "$which" "$seed" "${SYNTHETIC:-600}" "$draws" "$at_max" <<'PY'
 import datetime, hashlib, json, os, subprocess, sys
-out, binary, which, seed, synthetic, draws = sys.argv[1:]
+out, binary, which, seed, synthetic, draws, at_max = sys.argv[1:]
 def git(*a):
     try:
         return subprocess.run(["git", *a], capture_output=True, text=True, check=True).stdout.strip()
@@ -73,6 +75,7 @@ for s in index["samples"]:
     counts[s["source"]] = counts.get(s["source"], 0) + 1
 info = {"which": which, "seed": int(seed), "synthetic": int(synthetic) if which == "train" else 0,
         "draws": int(draws) if which == "train" else 1,
+        "pose_noise_at_max": float(at_max) if which == "train" else 0.0,
         "samples": counts, "binary": os.path.abspath(binary), "binary_sha256": sha(binary),
         "binary_mtime": datetime.datetime.fromtimestamp(os.path.getmtime(binary)).isoformat(timespec="seconds"),
         "built_from_commit": os.environ.get("FLOWDEPTH_COMMIT"),

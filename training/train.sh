@@ -7,7 +7,7 @@
 #
 # Needs: training/setup.sh (Debian python3-torch etc.; run here, idempotent) and
 # scripts/setup (.venv with onnxruntime, the ONNX Runtime library for flowdepth).
-# Environment: SEED (1), STEPS (20000), FUSION_DATA (out/fusion-data: generated data and
+# Environment: SEED (1), STEPS (25000), FUSION_DATA (out/fusion-data: generated data and
 # run folders, never in the repository), THREADS (2), and which flowdepth makes the data:
 # FLOWDEPTH_REV (default HEAD): that commit, extracted with `git archive` (read-only; the
 # working tree's uncommitted changes do not leak in) under $FUSION_DATA/src/<commit> and
@@ -17,7 +17,7 @@ set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 seed="${SEED:-1}"
-steps="${STEPS:-20000}"
+steps="${STEPS:-25000}"
 threads="${THREADS:-2}"
 data="${FUSION_DATA:-$root/out/fusion-data}"
 training/setup.sh
@@ -62,7 +62,7 @@ fi
 # them only oversubscribes the 2 cores).
 OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS="$threads" /usr/bin/python3 training/train_fusion.py \
     --data "$data/train" --out models --run "$run" --steps "$steps" --seed "$seed" --threads "$threads" \
-    --data-command "SEED=$seed training/export_data.sh train (flowdepth export-fusion-data, SYNTHETIC=${SYNTHETIC:-600}, DRAWS=${DRAWS:-2})" \
+    --data-command "SEED=$seed training/export_data.sh train (flowdepth export-fusion-data, SYNTHETIC=${SYNTHETIC:-600}, DRAWS=${DRAWS:-3}, AT_MAX=${AT_MAX:-0.5})" \
     --train-command "$invocation"
 .venv/bin/python training/check_onnx.py models/fusion.onnx --reference "$run/reference.npz" --latency --threads "$threads" --json "$run/check.json"
 .venv/bin/python training/probe_rust.py "$FLOWDEPTH_BIN" --model models/fusion.onnx | tee "$run/probe.json"

@@ -156,7 +156,8 @@ def main():
             w(f"| {key} | {lic[key][0]} | {samples[key]['train']} | {samples[key]['validation']} | {lic[key][1]} |")
     w("")
     w("Every sample is made by flowdepth itself (`flowdepth export-fusion-data`): built-in flow (medium preset), "
-      "source poses perturbed by up to 1 deg / 5 cm (uniform, seeded; each real target exported "
+      f"source poses perturbed by 1 deg / 5 cm: for a share {exp.get('pose_noise_at_max', 0.0):g} of the targets (drawn) every source by exactly that "
+      "(the benches' protocol), for the others by magnitudes uniform up to it (seeded; each real target exported "
       f"{exp.get('draws', 1)} time(s), each with its own draw), pose refinement with a 1 deg rotation prior (README \"Pose refinement with a rotation prior\"), flow-to-depth; so the network "
       "sees the real errors of the proposals. **Held out, never trained on or used for model selection:** 7-Scenes "
       "redkitchen 200-299 and ICL-NUIM 150-210. Validation (monitoring only, no selection: the final weights are "

@@ -120,12 +120,21 @@ fn write_sample(dir: &Path, id: &str, frame: &Frame, gt: &ScalarMap, result: &Ta
 pub struct ExportSettings<'a> {
     pub flows: &'a dyn FlowProvider,
     pub noise: PoseNoise,
+    /// The share of targets (0..=1) whose sources are all moved by exactly the maximum
+    /// of `noise` (the benches' protocol); the others draw magnitudes uniformly up to it.
+    pub at_max_share: f64,
     pub seed: u64,
     /// Pose refinement and its options; `None`: no refinement.
     pub refine: Option<RefineOptions>,
 }
 
 impl ExportSettings<'_> {
+    /// One target's draw: whether its sources move by exactly the maximum (no random
+    /// number is drawn when the share is 0, so such exports repeat older ones).
+    fn draw_at_max(&self, rng: &mut impl Rng) -> bool {
+        self.at_max_share > 0.0 && rng.random::<f64>() < self.at_max_share
+    }
+
     /// The pipeline options of an export: proposals only, refined as set.
     fn options(&self, scene: ScenePreset) -> Options {
         Options {
@@ -157,13 +166,14 @@ fn export_sequence(out: &Path, id: &str, label: &str, sequence: &Sequence, targe
     let options = settings.options(sequence.scene);
     let fusions = Fusions::new(None);
     for &t in targets {
-        let noisy = perturb_frames(&frames, t, &settings.noise, false, &mut rng);
+        let at_max = settings.draw_at_max(&mut rng);
+        let noisy = perturb_frames(&frames, t, &settings.noise, at_max, &mut rng);
         let frame = &frames[t];
         let Some(gt) = sequence.frames[t].ground_truth(frame.image.width, frame.image.height)? else { continue };
         let Some(result) = estimate_one(&noisy, t, &options, settings.flows, &fusions)? else { continue };
         let id = format!("{id}_{}", frame.name);
         let meta = serde_json::json!({
-            "source": label, "frame": frame.name, "pose_noise": settings.noise, "refine_options": settings.refine,
+            "source": label, "frame": frame.name, "pose_noise": settings.noise, "pose_noise_at_max": at_max, "refine_options": settings.refine,
             "sources": result.sources.iter().map(|s| serde_json::json!({
                 "frame": frames[s.index].name, "baseline_m": s.baseline_m,
                 "objective_before": s.refinement.map(|r| r.objective_before), "objective_after": s.refinement.map(|r| r.objective_after),
@@ -224,11 +234,12 @@ fn export_synthetic(out: &Path, id: &str, count: usize, settings: &ExportSetting
         let (setting, w, h) = if n % 2 == 0 { (ScenePreset::Outdoor, 416, 128) } else { (ScenePreset::Indoor, 320, 240) };
         let (frames, depths) = synthetic_sequence(&mut rng, setting, w, h, 5);
         let t = 2;
-        let noisy = perturb_frames(&frames, t, &settings.noise, false, &mut rng);
+        let at_max = settings.draw_at_max(&mut rng);
+        let noisy = perturb_frames(&frames, t, &settings.noise, at_max, &mut rng);
         let options = settings.options(setting);
         let Some(result) = estimate_one(&noisy, t, &options, settings.flows, &fusions)? else { continue };
         let id = format!("{id}_{n:05}");
-        let meta = serde_json::json!({"source": "synthetic", "setting": setting, "pose_noise": settings.noise, "refine_options": settings.refine, "sources": result.sources.len()});
+        let meta = serde_json::json!({"source": "synthetic", "setting": setting, "pose_noise": settings.noise, "pose_noise_at_max": at_max, "refine_options": settings.refine, "sources": result.sources.len()});
         write_sample(out, &id, &frames[t], &depths[t], &result, &meta)?;
         index.samples.push(IndexEntry { id, source: "synthetic".into(), width: w, height: h, slots_used: result.slots.len() });
     }
@@ -274,5 +285,18 @@ mod tests {
         let moved = noise.apply(&base, true, &mut rng);
         assert!((crate::camera::rotation_error_deg(&base, &moved) - 1.0).abs() < 1e-9);
         assert!(((base.inverse() * moved).translation.vector.norm() - 0.05).abs() < 1e-12);
+    }
+
+    #[test]
+    fn at_max_share_picks_targets_and_draws_nothing_when_zero() {
+        let flows = crate::flow::builtin::BuiltinFlow::new(crate::flow::builtin::Preset::Fast);
+        let settings = |at_max_share| ExportSettings { flows: &flows, noise: PoseNoise::NONE, at_max_share, seed: 0, refine: None };
+        let (mut a, b) = (ChaCha8Rng::seed_from_u64(3), ChaCha8Rng::seed_from_u64(3));
+        assert!(!settings(0.0).draw_at_max(&mut a));
+        assert_eq!(a, b, "share 0 must leave the random stream of older exports unchanged");
+        let draws: Vec<bool> = (0..1000).map(|_| settings(0.5).draw_at_max(&mut a)).collect();
+        let share = draws.iter().filter(|&&d| d).count();
+        assert!((400..600).contains(&share), "{share} of 1000 at the maximum");
+        assert!((0..100).all(|_| settings(1.0).draw_at_max(&mut a)));
     }
 }
