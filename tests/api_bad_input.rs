@@ -183,6 +183,7 @@ fn cases() -> Vec<Case> {
         ]),
         json_case("onnx fusion without a model", with(base(), |r| r["options"]["fusion"] = json!("onnx")), 400, &["options.fusion", "no fusion model is loaded"]),
         json_case("onnx flow without a model", with(base(), |r| r["flow"] = json!({"backend": "onnx"})), 400, &["options.flow_backend", "no flow model is loaded"]),
+        json_case("onnx flow with a preset", with(base(), |r| r["flow"] = json!({"backend": "onnx", "preset": "fast"})), 400, &["options.flow_preset", "presets are for the builtin"]),
         json_case("duplicate frame names", with(base(), |r| r["frames"][1]["name"] = json!("000")), 400, &["frames[1].name", "'000' is also the name of frames[0]"]),
         json_case("bad base64", with(base(), |r| r["frames"][0]["image"]["data"] = json!("@@@not base64@@@")), 400, &["frames[0].image.data", "bad base64"]),
         json_case("data and part both", with(base(), |r| r["frames"][0]["image"]["part"] = json!("x")), 400, &["frames[0].image", "not both"]),

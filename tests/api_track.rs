@@ -3,8 +3,7 @@
 //! before), and the window never holds more than its bounds.
 
 mod api_support;
-
-use std::path::Path;
+mod common;
 
 use api_support::*;
 use flowdepth::api::pb;
@@ -13,7 +12,7 @@ use flowdepth::grid::Grid;
 use flowdepth::pipeline::Frame;
 
 fn sequence() -> Sequence {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/icl_nuim_augmented/livingroom1_clean_micro");
+    let root = common::data_dir().join("icl_nuim_augmented/livingroom1_clean_micro");
     icl_nuim::load(&root, &root.join("trajectory_open3d_estimated.log"), 0..40).unwrap()
 }
 

@@ -9,15 +9,7 @@ use flowdepth::eval::datasets::{Sequence, deepvideomvs, icl_nuim, kitti_odometry
 use flowdepth::grid::ScalarMap;
 use nalgebra::Point3;
 
-fn shared_data() -> Option<PathBuf> {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data");
-    if p.is_dir() {
-        Some(p)
-    } else {
-        println!("skipped: {} is absent", p.display());
-        None
-    }
-}
+
 
 /// Median relative difference between frame j's depth and frame i's depth warped into
 /// frame j with the relative pose `t_ji` (frame i camera -> frame j camera).
@@ -79,8 +71,8 @@ fn icl_nuim_poses_and_depth_are_consistent() {
 
 #[test]
 fn seven_scenes_registered_depth_is_consistent_with_the_poses() {
-    let Some(data) = shared_data() else { return };
-    let seq = seven_scenes::load(&data.join("seven_scenes/redkitchen"), 200..215).unwrap();
+    let Some(root) = common::shared_data("seven_scenes/redkitchen") else { return };
+    let seq = seven_scenes::load(&root, 200..215).unwrap();
     // Registered from f = 585 to the colour camera's f = 525: a smaller footprint.
     let gt = seq.frames[0].ground_truth(640, 480).unwrap().unwrap();
     let covered = gt.data.iter().filter(|&&z| z > 0.0).count() as f64 / gt.len() as f64;
@@ -129,8 +121,8 @@ fn kitti_odometry_poses_fit_the_flow_of_a_real_pair() {
 
 #[test]
 fn middlebury_calibration_gives_the_documented_depth_range() {
-    let Some(data) = shared_data() else { return };
-    let pair = middlebury_stereo::load(&data.join("middlebury_stereo_2014/trainingQ/Motorcycle")).unwrap();
+    let Some(root) = common::shared_data("middlebury_stereo_2014/trainingQ/Motorcycle") else { return };
+    let pair = middlebury_stereo::load(&root).unwrap();
     let valid: Vec<f32> = pair.depth.data.iter().copied().filter(|&d| d > 0.0).collect();
     let (lo, hi) = valid.iter().fold((f32::MAX, 0f32), |(a, b), &d| (a.min(d), b.max(d)));
     assert!((1.9..2.1).contains(&lo) && (4.4..4.7).contains(&hi), "{lo}..{hi}");
@@ -402,7 +394,7 @@ fn whole_sequence_loaders_find_every_frame() {
     let seq = icl_nuim::load_all(&root).unwrap();
     assert_eq!(seq.frames.len(), 40);
     assert_eq!(seq.frames[39].number(), Some(39));
-    let Some(data) = shared_data() else { return };
+    let Some(data) = common::shared_data("") else { return };
     let seq = seven_scenes::load_all(&data.join("seven_scenes/redkitchen")).unwrap();
     assert_eq!((seq.frames.len(), seq.frames[0].number(), seq.frames[299].number()), (300, Some(0), Some(299)));
     let seq = seven_scenes::load_all(&data.join("seven_scenes/redkitchen_png")).unwrap();

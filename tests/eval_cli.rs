@@ -198,11 +198,7 @@ fn metrics_equal_an_independent_recomputation_from_the_npys() {
 
 #[test]
 fn seven_scenes_metrics_equal_a_recomputation_when_the_shared_data_is_there() {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/seven_scenes/redkitchen");
-    if !root.is_dir() {
-        println!("skipped: {} is absent", root.display());
-        return;
-    }
+    let Some(root) = common::shared_data("seven_scenes/redkitchen") else { return };
     let out = scratch("seven_scenes");
     run_ok(
         &["eval", "--format", "seven_scenes", "--frames", "200..300", "--step", "33", "--flow-preset", "fast", "--fusion", "classical", "--progress", "none"],

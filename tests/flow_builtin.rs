@@ -2,6 +2,8 @@
 //! warp, a camera rotation with and without a pose prior; thread-count determinism; odd
 //! sizes; invalid input.
 
+mod common;
+
 use flowdepth::camera::{Intrinsics, Pose};
 use flowdepth::flow::builtin::{BuiltinFlow, Preset};
 use flowdepth::flow::{FlowEstimator, PosePrior};
@@ -265,11 +267,7 @@ fn a_correct_prior_does_not_hurt_real_stereo_depth() {
     // The rectified stereo pairs of shared/data as two-view windows (pure x baseline, the
     // infinite-depth flow 0 on KITTI and +33 px on Middlebury, whose principal points
     // differ): the prior's candidates must not pull patches away from the true disparity.
-    let data = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data");
-    if !data.join("middlebury_stereo_2014").exists() || !data.join("kitti_stereo_2015").exists() {
-        println!("skipped: {} is absent", data.display());
-        return;
-    }
+    let (Some(data), Some(_), Some(_)) = (common::shared_data(""), common::shared_data("middlebury_stereo_2014"), common::shared_data("kitti_stereo_2015")) else { return };
     use flowdepth::bench::depth::{score_stereo, stereo_pairs, stereo_proposal};
     for (name, pair) in stereo_pairs(&data).unwrap() {
         let with = score_stereo(name, &pair, &stereo_proposal(&pair, &BuiltinFlow::default()).unwrap());

@@ -98,33 +98,38 @@ fn block_mean_log_upsampled(depth: &[f32], w: usize, h: usize) -> Vec<f32> {
     flowdepth::grid::resize_bilinear(&reduced, rw, rh, w, h)
 }
 
+/// With and without the mirror-image average: the test model's answer (slot 0's reduced
+/// ln d) must come back in the input's orientation either way (a mirror left undone would
+/// reverse the columns of this depth ramp).
 #[test]
 fn onnx_fusion_follows_the_tensor_contract() {
-    let net = OnnxFusion::load(&test_model("fusion_slot0"), &OnnxFusionOptions::default()).unwrap();
-    // Odd size: reduction with partial edge blocks, padding to a multiple of 8, cropping.
-    let (w, h) = (37, 23);
-    let image = Grid::filled(w, h, [100u8, 150, 200]);
-    // Slot 0: depth 2^(c/8) (so ln d is linear in c), confidence 1; slot 1 irrelevant.
-    let depth: Vec<f32> = (0..w * h).map(|i| 2f32.powf((i % w) as f32 / 8.0)).collect();
-    let slot0 = Proposal { depth: Grid::from_vec(w, h, depth.clone()).unwrap(), confidence: Grid::filled(w, h, 1.0) };
-    let slot1 = Proposal { depth: Grid::filled(w, h, 50.0), confidence: Grid::filled(w, h, 0.3) };
-    let fused = net.fuse(&image, &[slot0.clone(), slot1]).unwrap();
-    // The prediction: the network returns slot 0's reduced ln d - ln s; the Rust side adds
-    // ln s back, so D = exp(bilinear(block mean of ln d)) whatever s is.
-    let expected = block_mean_log_upsampled(&depth, w, h);
-    for i in 0..w * h {
-        let want = expected[i].exp();
-        assert!((fused.depth.data[i] - want).abs() <= 1e-4 * want, "pixel {i}: {} vs {want}", fused.depth.data[i]);
+    for flip_average in [false, true] {
+        let net = OnnxFusion::load(&test_model("fusion_slot0"), &OnnxFusionOptions { flip_average, ..Default::default() }).unwrap();
+        // Odd size: reduction with partial edge blocks, padding to a multiple of 8, cropping.
+        let (w, h) = (37, 23);
+        let image = Grid::filled(w, h, [100u8, 150, 200]);
+        // Slot 0: depth 2^(c/8) (so ln d is linear in c), confidence 1; slot 1 irrelevant.
+        let depth: Vec<f32> = (0..w * h).map(|i| 2f32.powf((i % w) as f32 / 8.0)).collect();
+        let slot0 = Proposal { depth: Grid::from_vec(w, h, depth.clone()).unwrap(), confidence: Grid::filled(w, h, 1.0) };
+        let slot1 = Proposal { depth: Grid::filled(w, h, 50.0), confidence: Grid::filled(w, h, 0.3) };
+        let fused = net.fuse(&image, &[slot0.clone(), slot1]).unwrap();
+        // The prediction: the network returns slot 0's reduced ln d - ln s; the Rust side adds
+        // ln s back, so D = exp(bilinear(block mean of ln d)) whatever s is.
+        let expected = block_mean_log_upsampled(&depth, w, h);
+        for i in 0..w * h {
+            let want = expected[i].exp();
+            assert!((fused.depth.data[i] - want).abs() <= 1e-4 * want, "flip_average {flip_average}, pixel {i}: {} vs {want}", fused.depth.data[i]);
+        }
+        // Confidence 1 - exp(-tau / b) with b = 0.05, tau = 0.1.
+        let c = 1.0 - (-0.1f32 / 0.05).exp();
+        assert!(fused.confidence.data.iter().all(|&x| (x - c).abs() < 1e-5));
+        // No proposal at all: s = 1, log depth 0, so depth 1 everywhere.
+        let rgb_only = net.fuse(&image, &[]).unwrap();
+        assert!(rgb_only.depth.data.iter().all(|&d| (d - 1.0).abs() < 1e-6));
+        // Five slots are too many.
+        let e = net.fuse(&image, &vec![slot0; 5]).unwrap_err().to_string();
+        assert!(e.contains("at most 4"), "{e}");
     }
-    // Confidence 1 - exp(-tau / b) with b = 0.05, tau = 0.1.
-    let c = 1.0 - (-0.1f32 / 0.05).exp();
-    assert!(fused.confidence.data.iter().all(|&x| (x - c).abs() < 1e-5));
-    // No proposal at all: s = 1, log depth 0, so depth 1 everywhere.
-    let rgb_only = net.fuse(&image, &[]).unwrap();
-    assert!(rgb_only.depth.data.iter().all(|&d| (d - 1.0).abs() < 1e-6));
-    // Five slots are too many.
-    let e = net.fuse(&image, &vec![slot0; 5]).unwrap_err().to_string();
-    assert!(e.contains("at most 4"), "{e}");
 }
 
 /// A model with the optional third input `log_s` (sidecar `inputs.log_s`) gets ln s, the

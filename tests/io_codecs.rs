@@ -1,8 +1,11 @@
 //! The `io` codecs on real files: fixtures copied under `tests/data/` (see its README)
 //! and, when the folder exists, non-redistributable data read from `../shared/data`.
 
+mod common;
+
 use std::path::PathBuf;
 
+use common::shared_data as shared;
 use flowdepth::grid::{FlowField, Grid, RgbImage, ScalarMap};
 use flowdepth::io::{depth, flo, image, kitti_flow, npy, pfm, viz};
 
@@ -10,16 +13,6 @@ fn fixture(relative: &str) -> PathBuf {
     PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data")).join(relative)
 }
 
-/// A file under `../shared/data`, or `None` (with the reason printed) when it is absent.
-fn shared(relative: &str) -> Option<PathBuf> {
-    let path = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data")).join(relative);
-    if path.is_file() {
-        Some(path)
-    } else {
-        eprintln!("skipped: {} is absent (shared data not available here)", path.display());
-        None
-    }
-}
 
 /// (fraction of pixels with a finite positive value, min, max of those).
 fn valid_stats(values: impl Iterator<Item = f32>) -> (f64, f32, f32) {

@@ -22,6 +22,9 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import contract as C  # noqa: E402
+
 CONFIG_KEYS = {"slots", "downsample", "pad_multiple", "confidence_tau", "inputs", "outputs"}
 OPTIONAL_KEYS = {"provenance"}
 
@@ -46,14 +49,6 @@ def check_sidecar(path):
     return config
 
 
-def session(model, threads):
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = threads
-    options.inter_op_num_threads = 1
-    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    return ort.InferenceSession(model, options, providers=["CPUExecutionProvider"])
-
-
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("model")
@@ -70,7 +65,7 @@ def main():
     opset = max(o.version for o in proto.opset_import if o.domain in ("", "ai.onnx"))
     if opset < 17:
         fail(f"opset {opset} < 17")
-    sess = session(args.model, args.threads)
+    sess = C.session(ort, args.model, args.threads)
     names_in = [i.name for i in sess.get_inputs()]
     names_out = [o.name for o in sess.get_outputs()]
     if sorted(names_in) != sorted(config["inputs"].values()):

@@ -1,6 +1,6 @@
 """The fusion network's tensor contract in numpy: exactly what `src/fusion/onnx.rs` does
-(`proposal_scale`, `reduce`, `pad`, `OnnxFusion::inputs`, and the output side of
-`OnnxFusion::fuse`), plus the training-side pieces built on the same reduction (ground
+(`proposal_scale`, `reduce`, `pad`, `OnnxFusion::reduced`, the mirrored second run and
+the output side of `OnnxFusion::fuse`), plus the training-side pieces built on the same reduction (ground
 truth at network resolution). Used by training (train_fusion.py), by the ONNX checks and
 the held-out evaluation (check_onnx.py, eval_heldout.py), and tested against hand
 examples (test_contract.py) and against the Rust binary itself (probe_rust.py).
@@ -93,16 +93,19 @@ def reduce_slot_log(depth, conf, f):
     return reduce(log, valid, f)
 
 
-def network_inputs(rgb, slots, downsample, pad_multiple):
-    """The two input tensors and s, exactly as Rust `OnnxFusion::inputs` builds them.
+def network_inputs(rgb, slots, downsample, pad_multiple, flip=False):
+    """The two input tensors and s, exactly as Rust `OnnxFusion::reduced` and
+    `Reduced::padded` build them; `flip`: the reduced planes mirrored left-right before
+    the padding (the second run of the flip average).
 
     rgb: H x W x 3 uint8; slots: list (<= 4) of (depth, conf) float32 H x W.
     Returns (rgb 1x3xPHxPW, proposals 1x8xPHxPW, s)."""
     h, w, _ = rgb.shape
     f = downsample
     rh, rw, ph, pw = layout(h, w, downsample, pad_multiple)
+    orient = (lambda plane: plane[:, ::-1]) if flip else (lambda plane: plane)  # noqa: E731
     ones = np.ones((h, w), np.float32)
-    rgb_in = np.stack([pad(reduce(rgb[:, :, ch].astype(np.float32) / np.float32(255.0), ones, f)[0], ph, pw, True) for ch in range(3)])
+    rgb_in = np.stack([pad(orient(reduce(rgb[:, :, ch].astype(np.float32) / np.float32(255.0), ones, f)[0]), ph, pw, True) for ch in range(3)])
     s = proposal_scale(slots)
     s = np.float32(1.0 if s is None else s)
     ln_s = np.log(s)
@@ -113,10 +116,21 @@ def network_inputs(rgb, slots, downsample, pad_multiple):
             valid = np.where(d > 0, c, 0).astype(np.float32)
             log = np.where(d > 0, np.log(np.where(d > 0, d, 1).astype(np.float32)) - ln_s, 0).astype(np.float32)
             ld, cf = reduce(log, valid, f)
-            planes += [pad(ld, ph, pw, False), pad(cf, ph, pw, False)]
+            planes += [pad(orient(ld), ph, pw, False), pad(orient(cf), ph, pw, False)]
         else:
             planes += [np.zeros((ph, pw), np.float32)] * 2
     return rgb_in[None].astype(np.float32), np.stack(planes)[None].astype(np.float32), float(s)
+
+
+def session(ort, model, threads):
+    """An ONNX Runtime CPU session of `model` with `threads` intra-op threads, run
+    sequentially (as flowdepth's sessions); `ort` is the onnxruntime module (contract.py
+    itself imports numpy only)."""
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    return ort.InferenceSession(model, options, providers=["CPUExecutionProvider"])
 
 
 def feed(config, x_rgb, x_prop, s):
@@ -128,6 +142,29 @@ def feed(config, x_rgb, x_prop, s):
     if inputs.get("log_s"):
         out[inputs["log_s"]] = np.array([[np.log(np.float32(s))]], np.float32)
     return out
+
+
+def fuse(session, config, rgb, slots, flip_average=True):
+    """Fused (depth, confidence) at the image's size, as Rust `OnnxFusion::fuse` makes them
+    with `session` (an ONNX Runtime session of the model with sidecar `config`):
+    with `flip_average` (flowdepth's default) the network also runs on the mirrored input,
+    and the mean of the two log-depths and of the two Laplace scales b is used."""
+    h, w, _ = rgb.shape
+    f, pm = config["downsample"], config["pad_multiple"]
+    rh, rw, _, _ = layout(h, w, f, pm)
+    names = [config["outputs"]["log_depth"], config["outputs"]["log_scale"]]
+
+    def run(flip):
+        x_rgb, x_prop, s = network_inputs(rgb, slots, f, pm, flip)
+        ld, lb = (np.asarray(o).reshape(o.shape[-2:])[:rh, :rw] for o in session.run(names, feed(config, x_rgb, x_prop, s)))
+        return (ld[:, ::-1], lb[:, ::-1], s) if flip else (ld, lb, s)
+
+    ld, lb, s = run(False)
+    if flip_average:
+        ld2, lb2, _ = run(True)
+        ld = np.float32(0.5) * (ld + ld2)
+        lb = np.log(np.float32(0.5) * (np.exp(np.clip(lb, -30, 30)) + np.exp(np.clip(lb2, -30, 30))))
+    return outputs_to_depth(ld.astype(np.float32), lb.astype(np.float32), s, h, w, f, config["confidence_tau"])
 
 
 def taps(n_out, n_in):

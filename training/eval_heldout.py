@@ -80,11 +80,7 @@ def main():
     p.add_argument("--json")
     args = p.parse_args()
     config = json.load(open(os.path.splitext(args.model)[0] + ".json"))
-    f, pm, tau = config["downsample"], config["pad_multiple"], config["confidence_tau"]
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = args.threads
-    sess = ort.InferenceSession(args.model, options, providers=["CPUExecutionProvider"])
-    names = [config["outputs"]["log_depth"], config["outputs"]["log_scale"]]
+    sess = C.session(ort, args.model, args.threads)
     index = json.load(open(os.path.join(args.data, "index.json")))
     rng = np.random.default_rng(args.seed)
     rows = {k: {"metric": [], "median": []} for k in ("best_proposal", "network", "network+external", "network_rgb_only")}
@@ -92,9 +88,7 @@ def main():
     conf_err = []
 
     def fuse(rgb, slots):
-        x_rgb, x_prop, s = C.network_inputs(rgb, slots, f, pm)
-        ld, lb = sess.run(names, C.feed(config, x_rgb, x_prop, s))
-        return C.outputs_to_depth(ld, lb, s, rgb.shape[0], rgb.shape[1], f, tau)
+        return C.fuse(sess, config, rgb, slots)
 
     for e in index["samples"]:
         sid, h, w = e["id"], e["height"], e["width"]

@@ -4,8 +4,9 @@ padding reach the outputs; and a second probe with the optional input log_s = ln
 to both outputs) is run by `flowdepth estimate --fusion onnx` on a small window
 with odd sizes (edge blocks, padding), two flow proposals and two external proposals (one
 without a confidence map: the default 0.5); the same model is then run here in ONNX
-Runtime on the inputs contract.py builds from the dumped slots, and the fused depth and
-confidence must agree with flowdepth's.
+Runtime on the inputs contract.py builds from the dumped slots (both runs of flowdepth's
+default flip average: a mirror done wrong shows on these asymmetric probes), and the fused
+depth and confidence must agree with flowdepth's.
 
 With --model M, the same comparison for a trained model M (and its sidecar).
 
@@ -164,13 +165,9 @@ def compare(binary, tmp, model, config, window, name, label, depth_tol, conf_tol
     assert np.all(c3[d3 > 0] == C.DEFAULT_EXTERNAL_CONFIDENCE) and np.all(c3[d3 <= 0] == 0), "default external confidence"
     rgb = cv2.cvtColor(cv2.imread(os.path.join(tmp, f"{name}.png"), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
     h, w, _ = rgb.shape
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = 2
-    session = ort.InferenceSession(model, options, providers=["CPUExecutionProvider"])
-    x_rgb, x_prop, s = C.network_inputs(rgb, slots, config["downsample"], config["pad_multiple"])
-    names = [config["outputs"]["log_depth"], config["outputs"]["log_scale"]]
-    ld, lb = session.run(names, C.feed(config, x_rgb, x_prop, s))
-    depth, conf = C.outputs_to_depth(ld, lb, s, h, w, config["downsample"], config["confidence_tau"])
+    session = C.session(ort, model, 2)
+    s = C.proposal_scale(slots)
+    depth, conf = C.fuse(session, config, rgb, slots)
     rust_depth = np.load(os.path.join(out, f"{name}.depth.npy"))
     rust_conf = np.load(os.path.join(out, f"{name}.conf.npy"))
     worst_depth = float((np.abs(depth - rust_depth) / rust_depth).max())

@@ -77,6 +77,24 @@ def test_network_inputs():
     assert s == 1.0 and (x_prop == 0).all()
 
 
+def test_mirrored_inputs_mirror_the_reduced_planes_then_pad():
+    # Rust `reduction_is_a_weighted_block_mean` (mirrored part): the reduced planes reversed
+    # left-right, then the padding replicates the new edge (rgb) or is zero (proposals).
+    h, w = 3, 5
+    rgb = np.arange(h * w * 3, dtype=np.uint8).reshape(h, w, 3) * 5
+    d = np.exp(np.arange(h * w, dtype=np.float32).reshape(h, w) / 10)
+    c = np.linspace(0.1, 1.0, h * w, dtype=np.float32).reshape(h, w)
+    x_rgb, x_prop, s = C.network_inputs(rgb, [(d, c)], 2, 4)
+    m_rgb, m_prop, m_s = C.network_inputs(rgb, [(d, c)], 2, 4, flip=True)
+    rh, rw = 2, 3
+    assert m_s == s
+    assert np.array_equal(m_rgb[0, :, :rh, :rw], x_rgb[0, :, :rh, :rw][:, :, ::-1])
+    assert np.array_equal(m_rgb[0, :, :rh, rw:], np.repeat(m_rgb[0, :, :rh, rw - 1 : rw], 4 - rw, axis=2))
+    assert np.array_equal(m_rgb[0, :, rh:, :], np.repeat(m_rgb[0, :, rh - 1 : rh, :], 4 - rh, axis=1))
+    assert np.array_equal(m_prop[0, :, :rh, :rw], x_prop[0, :, :rh, :rw][:, :, ::-1])
+    assert (m_prop[0, :, rh:, :] == 0).all() and (m_prop[0, :, :, rw:] == 0).all()
+
+
 def test_feed_adds_log_s_only_when_the_sidecar_names_it():
     x_rgb, x_prop = np.zeros((1, 3, 4, 4), np.float32), np.zeros((1, 8, 4, 4), np.float32)
     old = {"inputs": {"rgb": "rgb", "proposals": "proposals"}}

@@ -3,7 +3,7 @@
 and writes `fusion.onnx`, its sidecar `fusion.json` and the loss curve `fusion_loss.png`.
 
     /usr/bin/python3 training/train_fusion.py --data out/fusion-data/train --out models \
-        --run out/fusion-data/runs/main --steps 20000 --seed 1 --threads 2
+        --run out/fusion-data/runs/main --steps 25000 --seed 1 --threads 2
 
 Everything follows the tensor contract of `src/fusion/onnx.rs` (numpy implementation:
 `contract.py`, checked against the Rust code by `probe_rust.py`): the network sees the
@@ -442,7 +442,7 @@ def main():
     p.add_argument("--data", required=True, help="export-fusion-data folder (index.json)")
     p.add_argument("--out", default=os.path.join(ROOT, "models"), help="where fusion.onnx/.json/_loss.png go")
     p.add_argument("--run", required=True, help="run folder: log, checkpoint, reference outputs")
-    p.add_argument("--steps", type=int, default=20000)
+    p.add_argument("--steps", type=int, default=25000)
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--batch", type=int, default=4)

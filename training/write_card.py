@@ -182,6 +182,10 @@ def main():
     w("- Outputs: `log_depth` = ln D - ln s; `log_scale` = ln b of a Laplace distribution of ln D. flowdepth crops the "
       "padding, resizes both bilinearly to the image, D = s exp(log_depth), confidence = 1 - exp(-tau / b) with tau = 0.1: "
       "the probability that |ln D - ln D_true| < 0.1 under the network's distribution.")
+    w("- Flip average (flowdepth's default, `--fusion-flip-average false` turns it off): the network runs twice, on the inputs "
+      "above and on their mirror image (the reduced planes reversed left-right, then padded), the second output is mirrored "
+      "back, and the mean of the two `log_depth` and of the two b is used; the network was trained with horizontal flips, "
+      "so both runs are in its training distribution. It costs a second network run.")
     w("- Slots: flow proposals first (by increasing baseline), then external ones, packed (as `src/pipeline.rs` fills them); "
       "the network was also trained with flow at slots 0-1 and external at 2-3 with gaps, so either convention works.")
     if probe:

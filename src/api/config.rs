@@ -40,6 +40,10 @@ pub struct FusionArgs {
     /// The fusion network (with its sidecar `<model>.json`).
     #[arg(long, env = "FLOWDEPTH_FUSION_MODEL", default_value = "models/fusion.onnx")]
     pub fusion_model: PathBuf,
+    /// Run the network on the target and on its mirror image and average the two answers
+    /// (`false`: one run, about half the network's time).
+    #[arg(long, env = "FLOWDEPTH_FUSION_FLIP_AVERAGE", default_value_t = true, action = clap::ArgAction::Set)]
+    pub fusion_flip_average: bool,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -74,7 +78,12 @@ impl FusionArgs {
             eprintln!("flowdepth: warning: no fusion model at {}: using classical fusion", self.fusion_model.display());
             return Ok(Fusions::new(None));
         }
-        let options = OnnxFusionOptions { sessions: sessions.max(1), intra_threads: threads, onnxruntime_lib: onnxruntime_lib.map(Path::to_path_buf) };
+        let options = OnnxFusionOptions {
+            sessions: sessions.max(1),
+            intra_threads: threads,
+            onnxruntime_lib: onnxruntime_lib.map(Path::to_path_buf),
+            flip_average: self.fusion_flip_average,
+        };
         Ok(Fusions::new(Some(OnnxFusion::load(&self.fusion_model, &options)?)))
     }
 }

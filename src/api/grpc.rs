@@ -178,13 +178,13 @@ pub fn estimate_input(r: pb::EstimateRequest) -> Result<EstimateInput> {
     Ok(EstimateInput { frames, intrinsics: r.intrinsics.as_ref().map(intrinsics), targets, proposals, flows, options, flow, output })
 }
 
-fn dense_map(m: &EncodedMap) -> pb::DenseMap {
+fn dense_map(m: EncodedMap) -> pb::DenseMap {
     let encoding = match m.encoding {
         MapEncoding::Float32 => pb::MapEncoding::Float32,
         MapEncoding::Png16 => pb::MapEncoding::Png16,
         MapEncoding::Npy => pb::MapEncoding::Npy,
     };
-    pb::DenseMap { encoding: encoding as i32, width: m.width as u32, height: m.height as u32, data: m.data.clone().into(), scale: m.scale.unwrap_or(0.0) }
+    pb::DenseMap { encoding: encoding as i32, width: m.width as u32, height: m.height as u32, data: m.data.into(), scale: m.scale.unwrap_or(0.0) }
 }
 
 fn flat(rows: [[f64; 4]; 4]) -> Vec<f64> {
@@ -201,13 +201,13 @@ fn fusion_mode(m: FusionMode) -> pb::FusionMode {
 
 /// One target's result as protobuf (the fields of [`target_summary`], as the REST reply
 /// has them); `names` are the window's frame names.
-pub fn target_result(r: &TargetResult, e: &EncodedTarget, names: &[&str]) -> pb::TargetResult {
+pub fn target_result(r: &TargetResult, e: EncodedTarget, names: &[&str]) -> pb::TargetResult {
     let t = target_summary(r, |i| names[i].to_string(), &OutputOptions::default());
     pb::TargetResult {
         index: t.index as u32,
         name: t.name,
-        depth: Some(dense_map(&e.depth)),
-        confidence: Some(dense_map(&e.confidence)),
+        depth: Some(dense_map(e.depth)),
+        confidence: Some(dense_map(e.confidence)),
         fusion: fusion_mode(t.fusion) as i32,
         sources: t
             .sources
@@ -322,7 +322,7 @@ impl pb::depth_service_server::DepthService for GrpcApi {
                     estimate_job(engine, ctx, &metrics, || estimate_input(request), |done| {
                         let names: Vec<&str> = done.prepared.frames.iter().map(|f| f.name.as_str()).collect();
                         Ok(pb::EstimateResponse {
-                            results: done.results.iter().zip(&done.encoded).map(|(r, e)| target_result(r, e, &names)).collect(),
+                            results: done.results.iter().zip(done.encoded).map(|(r, e)| target_result(r, e, &names)).collect(),
                             flowdepth_version: env!("CARGO_PKG_VERSION").into(),
                             min_baseline_m: done.prepared.options.threshold_m(),
                             timings: Some(stage_timings(&done.timings)),
@@ -398,12 +398,12 @@ impl pb::depth_service_server::DepthService for GrpcApi {
                             f
                         });
                         let step = w.push(engine, seq, input, &metrics)?;
-                        let response = match &step.outcome {
+                        let response = match step.outcome {
                             TrackOutcome::Depth { result, encoded, names } => {
                                 let names: Vec<&str> = names.iter().map(String::as_str).collect();
-                                pb::track_response::Outcome::Result(target_result(result, encoded, &names))
+                                pb::track_response::Outcome::Result(target_result(&result, *encoded, &names))
                             }
-                            TrackOutcome::Skip { kind, message } => pb::track_response::Outcome::Skip(skip(*kind, message.clone())),
+                            TrackOutcome::Skip { kind, message } => pb::track_response::Outcome::Skip(skip(kind, message)),
                         };
                         Ok((response, step.window_frames, step.window_bytes))
                     })
@@ -417,16 +417,20 @@ impl pb::depth_service_server::DepthService for GrpcApi {
                         };
                         (o, kind)
                     }
-                    Err(e @ Error::Overloaded { .. }) => (pb::track_response::Outcome::Skip(skip(SkipKind::Overloaded, e.to_string())), "overloaded"),
-                    Err(e @ Error::DeadlineExceeded(_)) => {
-                        (pb::track_response::Outcome::Skip(skip(SkipKind::DeadlineExceeded, e.to_string())), "deadline_exceeded")
-                    }
-                    Err(e) => {
-                        let status = to_status(&e);
-                        code = status.code();
-                        let _ = tx.send(Err(status)).await;
-                        break;
-                    }
+                    Err(e) => match SkipKind::of(&e) {
+                        // Overloaded or past the deadline: this frame is skipped, the stream goes on.
+                        Some(reason) => {
+                            let skipped = skip(reason, e.to_string());
+                            let kind = skip_label(skipped.reason);
+                            (pb::track_response::Outcome::Skip(skipped), kind)
+                        }
+                        None => {
+                            let status = to_status(&e);
+                            code = status.code();
+                            let _ = tx.send(Err(status)).await;
+                            break;
+                        }
+                    },
                 };
                 metrics_track(&state, kind);
                 let response = pb::TrackResponse { sequence: seq, name, outcome: Some(outcome), window_frames: held.0 as u32, window_bytes: held.1 as u64 };

@@ -535,17 +535,17 @@ struct Reply {
     body: Vec<u8>,
 }
 
-fn respond(done: &Estimated, query: &EstimateQuery) -> Result<Reply> {
+fn respond(mut done: Estimated, query: &EstimateQuery) -> Result<Reply> {
     if let Some(format) = query.format {
         let target = query.target.expect("checked before");
         let Some(k) = done.results.iter().position(|r| r.index == target) else {
             return Err(Error::invalid("target", format!("frame {target} is not among the request's targets")));
         };
-        let e = &done.encoded[k];
+        let e = done.encoded.swap_remove(k);
         if format == FileFormat::Viz {
-            return Ok(Reply { content_type: "image/png", headers: vec![], body: e.viz_png.clone().unwrap_or_default() });
+            return Ok(Reply { content_type: "image/png", headers: vec![], body: e.viz_png.unwrap_or_default() });
         }
-        let m = if query.map == Some(WhichMap::Confidence) { &e.confidence } else { &e.depth };
+        let m = if query.map == Some(WhichMap::Confidence) { e.confidence } else { e.depth };
         let mut headers = vec![("x-flowdepth-width", m.width.to_string()), ("x-flowdepth-height", m.height.to_string())];
         if let Some(s) = m.scale {
             headers.push(("x-flowdepth-scale", s.to_string()));
@@ -554,7 +554,7 @@ fn respond(done: &Estimated, query: &EstimateQuery) -> Result<Reply> {
             FileFormat::Png16 => "image/png",
             _ => "application/octet-stream",
         };
-        return Ok(Reply { content_type, headers, body: m.data.clone() });
+        return Ok(Reply { content_type, headers, body: m.data });
     }
     let summary = summarize(&done.prepared.frames, &done.results, &done.prepared.options, &OutputOptions::default());
     let response = EstimateResponseJson {

@@ -44,23 +44,27 @@ impl Engine {
         Engine { default_flow, default_backend, default_preset, builtin, fusions, limits, models }
     }
 
-    /// The flow a request asked for.
+    /// The flow a request asked for: a preset alone means the builtin flow, nothing at all
+    /// the server's default; the server's own estimator serves whatever matches it.
     pub fn flow_for(&self, choice: &FlowChoice) -> Result<&Box<dyn FlowEstimator>> {
-        let builtin = |p: Preset| &self.builtin.iter().find(|(q, _)| *q == p).expect("every preset").1;
-        match (choice.backend, choice.preset) {
-            (Some(FlowBackend::Onnx), Some(_)) => {
+        let backend = choice.backend.unwrap_or(if choice.preset.is_some() { FlowBackend::Builtin } else { self.default_backend });
+        match backend {
+            FlowBackend::Onnx if choice.preset.is_some() => {
                 Err(Error::invalid("options.flow_preset", "presets are for the builtin flow backend, not onnx"))
             }
-            (Some(FlowBackend::Onnx), None) if self.default_backend == FlowBackend::Onnx => Ok(&self.default_flow),
-            (Some(FlowBackend::Onnx), None) => Err(Error::invalid(
+            FlowBackend::Onnx if self.default_backend == FlowBackend::Onnx => Ok(&self.default_flow),
+            FlowBackend::Onnx => Err(Error::invalid(
                 "options.flow_backend",
                 "onnx flow was asked for but no flow model is loaded (start the server with --flow onnx --flow-model M)",
             )),
-            (None, None) => Ok(&self.default_flow),
-            (_, Some(p)) if self.default_backend == FlowBackend::Builtin && p == self.default_preset => Ok(&self.default_flow),
-            (_, Some(p)) => Ok(builtin(p)),
-            (Some(FlowBackend::Builtin), None) if self.default_backend == FlowBackend::Builtin => Ok(&self.default_flow),
-            (Some(FlowBackend::Builtin), None) => Ok(builtin(self.default_preset)),
+            FlowBackend::Builtin => {
+                let preset = choice.preset.unwrap_or(self.default_preset);
+                if self.default_backend == FlowBackend::Builtin && preset == self.default_preset {
+                    Ok(&self.default_flow)
+                } else {
+                    Ok(&self.builtin.iter().find(|(q, _)| *q == preset).expect("every preset").1)
+                }
+            }
         }
     }
 
@@ -276,7 +280,7 @@ pub fn estimate_job<R>(
     ctx: JobContext,
     metrics: &Metrics,
     parse: impl FnOnce() -> Result<super::convert::EstimateInput>,
-    respond: impl FnOnce(&Estimated) -> Result<R>,
+    respond: impl FnOnce(Estimated) -> Result<R>,
 ) -> Result<R> {
     use super::convert::{ServiceTimings, encode_results, prepare};
     use crate::pipeline::ms_since;
@@ -297,7 +301,7 @@ pub fn estimate_job<R>(
     // before `respond` (for the response itself) and once after (for the metrics).
     done.timings.encode_ms = ms_since(encoding);
     done.timings.total_ms = ctx.queue_ms + ms_since(started);
-    let response = respond(&done)?;
+    let response = respond(done)?;
     metrics.observe_stage_ms("encode", ms_since(encoding));
     Ok(response)
 }

@@ -25,6 +25,19 @@ pub enum SkipKind {
     DeadlineExceeded,
 }
 
+impl SkipKind {
+    /// The skip that a failure of one frame becomes; `None` for a failure of the server.
+    pub fn of(e: &Error) -> Option<SkipKind> {
+        match e {
+            Error::InvalidInput { .. } => Some(SkipKind::InvalidFrame),
+            Error::TooLarge { .. } => Some(SkipKind::TooLarge),
+            Error::Overloaded { .. } => Some(SkipKind::Overloaded),
+            Error::DeadlineExceeded(_) => Some(SkipKind::DeadlineExceeded),
+            _ => None,
+        }
+    }
+}
+
 #[derive(Debug)]
 pub enum TrackOutcome {
     /// The frame's depth; `names` are the window's frame names (indices of `result` refer
@@ -77,6 +90,14 @@ impl TrackWindow {
         self.step(TrackOutcome::Skip { kind, message: message.into() })
     }
 
+    /// A frame's failure as its skip, or the server's failure as the error.
+    fn skip_or_fail(&self, e: Error) -> Result<TrackStep> {
+        match SkipKind::of(&e) {
+            Some(kind) => Ok(self.skip(kind, e.to_string())),
+            None => Err(e),
+        }
+    }
+
     /// Adds frame number `sequence` of the stream and estimates its depth when it has a
     /// source. Bad input is a skip; only a failure of the server is an error.
     pub fn push(&mut self, engine: &Engine, sequence: u64, input: Result<FrameInput>, metrics: &Metrics) -> Result<TrackStep> {
@@ -84,9 +105,7 @@ impl TrackWindow {
         let decoded = input.and_then(|f| decode_frame(sequence as usize, &f, None, &engine.limits));
         let frame = match decoded {
             Ok(f) => f,
-            Err(e @ Error::TooLarge { .. }) => return Ok(self.skip(SkipKind::TooLarge, e.to_string())),
-            Err(e @ Error::InvalidInput { .. }) => return Ok(self.skip(SkipKind::InvalidFrame, e.to_string())),
-            Err(e) => return Err(e),
+            Err(e) => return self.skip_or_fail(e),
         };
         metrics.observe_stage("decode", started.elapsed());
         if let Some(held) = self.frames.iter().find(|f| f.name == frame.name) {
@@ -126,8 +145,7 @@ impl TrackWindow {
         let request = Request { frames, targets: Some(&[target]), options: &self.options, external: &external };
         let mut results = match pipeline::estimate(&request, estimator, &engine.fusions) {
             Ok(r) => r,
-            Err(e @ Error::InvalidInput { .. }) => return Ok(self.skip(SkipKind::InvalidFrame, e.to_string())),
-            Err(e) => return Err(e),
+            Err(e) => return self.skip_or_fail(e),
         };
         let names = frames.iter().map(|f| f.name.clone()).collect();
         let result = results.remove(0);
@@ -137,8 +155,7 @@ impl TrackWindow {
         let encoding = std::time::Instant::now();
         let encoded = match encode_results(std::slice::from_ref(&result), &self.output) {
             Ok(mut e) => e.remove(0),
-            Err(e @ Error::InvalidInput { .. }) => return Ok(self.skip(SkipKind::InvalidFrame, e.to_string())),
-            Err(e) => return Err(e),
+            Err(e) => return self.skip_or_fail(e),
         };
         metrics.observe_stage("encode", encoding.elapsed());
         Ok(self.step(TrackOutcome::Depth { result: Box::new(result), encoded: Box::new(encoded), names }))

@@ -205,12 +205,16 @@ fn used_pixels(pred: &ScalarMap, gt: &ScalarMap, settings: &EvalSettings) -> Res
         let message = format!("is {}x{} but the ground truth is {}x{}", pred.width, pred.height, gt.width, gt.height);
         return Err(Error::invalid("pred", message));
     }
+    Ok(counted_gt(gt, settings).map(|(i, g)| (g, f64::from(pred.data[i]))).filter(|&(_, p)| p > 0.0).collect())
+}
+
+/// The ground-truth pixels that count: inside the crop, depth in (min_depth, max_depth);
+/// their row-major indices and depths. A pixel is then used where the prediction is > 0.
+pub fn counted_gt<'a>(gt: &'a ScalarMap, settings: &'a EvalSettings) -> impl Iterator<Item = (usize, f64)> + 'a {
     let (rows, cols) = settings.crop.window(gt.width, gt.height);
-    Ok(rows
-        .flat_map(|r| cols.clone().map(move |c| (r, c)))
-        .map(|(r, c)| (f64::from(*gt.get(r, c)), f64::from(*pred.get(r, c))))
-        .filter(|&(g, p)| g > settings.min_depth && g < settings.max_depth && p > 0.0)
-        .collect())
+    rows.flat_map(move |r| cols.clone().map(move |c| r * gt.width + c))
+        .map(|i| (i, f64::from(gt.data[i])))
+        .filter(|&(_, g)| g > settings.min_depth && g < settings.max_depth)
 }
 
 /// Metrics of one image from its used pixels; `None` when there are none.

@@ -93,13 +93,14 @@ fn frame_panel(out: &Path, row: &FrameRow, which: &str, max_depth: f64) -> Resul
     }))
 }
 
+/// The cells of one row of the metrics table, markdown and HTML alike: the nine metrics,
+/// then the coverage.
+fn metric_cells(m: &MeanMetrics, coverage: Option<f64>) -> impl Iterator<Item = String> + '_ {
+    NINE.iter().map(|(key, _, _)| fmt(metric_value(&m.mean, key))).chain(std::iter::once(coverage.map_or("-".into(), |c| format!("{:.1}%", 100.0 * c))))
+}
+
 fn metrics_table_md(m: &MeanMetrics, label: &str, coverage: Option<f64>) -> String {
-    let mut line = format!("| {label} |");
-    for (key, _, _) in NINE {
-        let _ = write!(line, " {} |", fmt(metric_value(&m.mean, key)));
-    }
-    let _ = write!(line, " {} |", coverage.map_or("-".into(), |c| format!("{:.1}%", 100.0 * c)));
-    line
+    format!("| {label} | {} |", metric_cells(m, coverage).collect::<Vec<_>>().join(" | "))
 }
 
 /// The shard and merge part of a report's settings line (empty for a plain run).
@@ -208,10 +209,10 @@ tr.failed td {{ background: #fdd; }} tr.skipped td {{ color: #888; }}
         s.push_str("<th>coverage</th><th>images</th></tr>\n");
         for (label, mm) in [("metric", &m.metric), ("median-scaled", &m.median_scaled)] {
             let _ = write!(s, "<tr><td class=\"l\">{label}</td>");
-            for (key, _, _) in NINE {
-                let _ = write!(s, "<td>{}</td>", fmt(metric_value(&mm.mean, key)));
+            for cell in metric_cells(mm, agg.coverage.map(|c| c.mean)) {
+                let _ = write!(s, "<td>{cell}</td>");
             }
-            let _ = write!(s, "<td>{}</td><td>{}</td></tr>\n", agg.coverage.map_or("-".into(), |c| format!("{:.1}%", 100.0 * c.mean)), mm.images);
+            let _ = write!(s, "<td>{}</td></tr>\n", mm.images);
         }
         s.push_str("</table>\n<p>Means over images of per-image metrics; metric = the prediction as it is, median-scaled = multiplied by median(gt)/median(pred) per image (the paper's protocol).</p>\n");
     }

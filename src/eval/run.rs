@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 
 use super::datasets::{self, Sequence};
 use super::fusion_data::PoseNoise;
-use super::metrics::{Crop, EvalSettings, MIN_DEPTH, image_report};
+use super::metrics::{Crop, EvalSettings, MIN_DEPTH, counted_gt, image_report};
 use super::progress::{Progress, ProgressMode};
 use super::report;
 use super::rows::{Bins, CONFIDENCE_BINS, DEPTH_BINS, FrameFiles, FrameRow, StageTimes, Status, file_stem};
@@ -383,26 +383,19 @@ fn target_seed(seed: u64, sequence: usize, index: usize) -> u64 {
 /// The pixels that count, as the metrics select them, binned by ground-truth depth and by
 /// confidence: sums of the metric abs_rel of the clipped prediction.
 fn bins(pred: &ScalarMap, confidence: &ScalarMap, gt: &ScalarMap, settings: &EvalSettings) -> (usize, Bins, Bins) {
-    let (rows, cols) = settings.crop.window(gt.width, gt.height);
     let (mut depth_bins, mut conf_bins) = (Bins::new(DEPTH_BINS), Bins::new(CONFIDENCE_BINS));
     let mut gt_pixels = 0;
-    for r in rows {
-        for c in cols.clone() {
-            let g = f64::from(*gt.get(r, c));
-            if !(g > settings.min_depth && g < settings.max_depth) {
-                continue;
-            }
-            gt_pixels += 1;
-            let p = f64::from(*pred.get(r, c));
-            if !(p > 0.0) {
-                continue;
-            }
-            let e = (g - p.clamp(settings.min_depth, settings.max_depth)).abs() / g;
-            let kd = ((g / settings.max_depth * DEPTH_BINS as f64) as usize).min(DEPTH_BINS - 1);
-            let kc = ((f64::from(*confidence.get(r, c)) * CONFIDENCE_BINS as f64) as usize).min(CONFIDENCE_BINS - 1);
-            depth_bins.add(kd, e);
-            conf_bins.add(kc, e);
+    for (i, g) in counted_gt(gt, settings) {
+        gt_pixels += 1;
+        let p = f64::from(pred.data[i]);
+        if !(p > 0.0) {
+            continue;
         }
+        let e = (g - p.clamp(settings.min_depth, settings.max_depth)).abs() / g;
+        let kd = ((g / settings.max_depth * DEPTH_BINS as f64) as usize).min(DEPTH_BINS - 1);
+        let kc = ((f64::from(confidence.data[i]) * CONFIDENCE_BINS as f64) as usize).min(CONFIDENCE_BINS - 1);
+        depth_bins.add(kd, e);
+        conf_bins.add(kc, e);
     }
     (gt_pixels, depth_bins, conf_bins)
 }

@@ -81,6 +81,9 @@ pub struct OnnxFusionOptions {
     /// Intra-op threads per session; 0 lets ONNX Runtime choose.
     pub intra_threads: usize,
     pub onnxruntime_lib: Option<PathBuf>,
+    /// Run the network also on the mirrored input and average the two (see
+    /// [`OnnxFusion`]'s `fuse`).
+    pub flip_average: bool,
 }
 
 /// A loaded fusion network.
@@ -88,6 +91,7 @@ pub struct OnnxFusion {
     model: PathBuf,
     config: FusionModelConfig,
     pool: SessionPool,
+    flip_average: bool,
 }
 
 impl std::fmt::Debug for OnnxFusion {
@@ -114,7 +118,7 @@ impl OnnxFusion {
         }
         let sessions = open_sessions(model, "fusion model", options.sessions, options.intra_threads, options.onnxruntime_lib.as_deref())?;
         check_model(&sessions[0], &config).map_err(|m| Error::file(model, format!("fusion model does not match its sidecar: {m}")))?;
-        Ok(OnnxFusion { model: model.to_path_buf(), config, pool: SessionPool::new(sessions) })
+        Ok(OnnxFusion { model: model.to_path_buf(), config, pool: SessionPool::new(sessions), flip_average: options.flip_average })
     }
 
     pub fn model_path(&self) -> &Path {
@@ -204,46 +208,97 @@ fn reduce(values: &[f32], weights: &[f32], l: &Layout, f: usize) -> (Vec<f32>, V
     (v, wsum)
 }
 
-/// Pads a reduced plane to the padded size, replicating edges or with zeros.
-fn pad(plane: &[f32], l: &Layout, replicate: bool, out: &mut Vec<f32>) {
+/// Pads a reduced plane (mirrored left-right when `flip`) to the padded size, replicating
+/// edges or with zeros.
+fn pad(plane: &[f32], l: &Layout, replicate: bool, flip: bool, out: &mut Vec<f32>) {
+    let column = |x: usize| if flip { l.rw - 1 - x } else { x };
     for y in 0..l.ph {
         for x in 0..l.pw {
             let inside = y < l.rh && x < l.rw;
             out.push(match (inside, replicate) {
-                (true, _) => plane[y * l.rw + x],
-                (false, true) => plane[y.min(l.rh - 1) * l.rw + x.min(l.rw - 1)],
+                (true, _) => plane[y * l.rw + column(x)],
+                (false, true) => plane[y.min(l.rh - 1) * l.rw + column(x.min(l.rw - 1))],
                 (false, false) => 0.0,
             });
         }
     }
 }
 
+/// The network-resolution inputs before padding: three RGB planes (padding replicates
+/// their edges), then per slot its log-depth and confidence planes (zero padding), and s.
+struct Reduced {
+    rgb: Vec<Vec<f32>>,
+    proposals: Vec<Vec<f32>>,
+    s: f32,
+}
+
+impl Reduced {
+    /// The padded `rgb` and `proposals` tensors' data, of the input or its mirror image.
+    fn padded(&self, l: &Layout, flip: bool) -> (Vec<f32>, Vec<f32>) {
+        let mut rgb = Vec::with_capacity(3 * l.pw * l.ph);
+        self.rgb.iter().for_each(|p| pad(p, l, true, flip, &mut rgb));
+        let mut proposals = Vec::with_capacity(2 * SLOTS * l.pw * l.ph);
+        self.proposals.iter().for_each(|p| pad(p, l, false, flip, &mut proposals));
+        (rgb, proposals)
+    }
+}
+
 impl OnnxFusion {
-    /// The two input tensors (rgb, proposals) and the scale s.
-    fn inputs(&self, target: &RgbImage, slots: &[Proposal], l: &Layout) -> (Vec<f32>, Vec<f32>, f32) {
+    /// The inputs at network resolution, before padding.
+    fn reduced(&self, target: &RgbImage, slots: &[Proposal], l: &Layout) -> Reduced {
         let f = self.config.downsample;
         let ones = vec![1f32; l.w * l.h];
-        let mut rgb = Vec::with_capacity(3 * l.pw * l.ph);
-        for ch in 0..3 {
-            let plane: Vec<f32> = target.data.iter().map(|p| p[ch] as f32 / 255.0).collect();
-            pad(&reduce(&plane, &ones, l, f).0, l, true, &mut rgb);
-        }
+        let rgb = (0..3)
+            .map(|ch| {
+                let plane: Vec<f32> = target.data.iter().map(|p| p[ch] as f32 / 255.0).collect();
+                reduce(&plane, &ones, l, f).0
+            })
+            .collect();
         let s = proposal_scale(slots).unwrap_or(1.0);
         let ln_s = s.ln();
-        let mut proposals = Vec::with_capacity(2 * SLOTS * l.pw * l.ph);
+        let mut proposals = Vec::with_capacity(2 * SLOTS);
         for k in 0..SLOTS {
             match slots.get(k) {
                 Some(p) => {
                     let valid: Vec<f32> = p.depth.data.iter().zip(&p.confidence.data).map(|(&d, &c)| if d > 0.0 { c } else { 0.0 }).collect();
                     let log: Vec<f32> = p.depth.data.iter().map(|&d| if d > 0.0 { d.ln() - ln_s } else { 0.0 }).collect();
                     let (ld, conf) = reduce(&log, &valid, l, f);
-                    pad(&ld, l, false, &mut proposals);
-                    pad(&conf, l, false, &mut proposals);
+                    proposals.extend([ld, conf]);
                 }
-                None => proposals.resize(proposals.len() + 2 * l.pw * l.ph, 0.0),
+                None => proposals.extend([vec![0.0; l.rw * l.rh], vec![0.0; l.rw * l.rh]]),
             }
         }
-        (rgb, proposals, s)
+        Reduced { rgb, proposals, s }
+    }
+
+    /// One network run on the (mirrored when `flip`) input: log-depth and log-scale at the
+    /// reduced size, unpadded and in the input's own orientation.
+    fn run(&self, inputs: &Reduced, l: &Layout, flip: bool) -> Result<(Vec<f32>, Vec<f32>)> {
+        let model_err = |what: &str, e: &dyn std::fmt::Display| Error::Internal(format!("fusion model {}: {what}: {e}", self.model.display()));
+        let (rgb, proposals) = inputs.padded(l, flip);
+        let rgb = Tensor::from_array(([1, 3, l.ph, l.pw], rgb)).map_err(|e| model_err("input", &e))?;
+        let props = Tensor::from_array(([1, 2 * SLOTS, l.ph, l.pw], proposals)).map_err(|e| model_err("input", &e))?;
+        let mut feed = vec![
+            (Cow::from(self.config.inputs.rgb.as_str()), SessionInputValue::from(rgb)),
+            (Cow::from(self.config.inputs.proposals.as_str()), SessionInputValue::from(props)),
+        ];
+        if let Some(name) = &self.config.inputs.log_s {
+            let log_s = Tensor::from_array(([1usize, 1], vec![inputs.s.ln()])).map_err(|e| model_err("input", &e))?;
+            feed.push((Cow::from(name.as_str()), SessionInputValue::from(log_s)));
+        }
+        let mut session = self.pool.checkout();
+        let outputs = session.run(feed).map_err(|e| model_err("run", &e))?;
+        let plane = |name: &str| -> Result<Vec<f32>> {
+            let value = outputs.get(name).ok_or_else(|| Error::Internal(format!("fusion model: no output `{name}`")))?;
+            let (shape, data) = value.try_extract_tensor::<f32>().map_err(|e| model_err("output", &e))?;
+            if shape[..] != [1, 1, l.ph as i64, l.pw as i64] {
+                return Err(model_err("output", &format!("`{name}` has shape {shape:?}, expected [1, 1, {}, {}]", l.ph, l.pw)));
+            }
+            // Crop the padding (and undo the mirror).
+            let column = |x: usize| if flip { l.rw - 1 - x } else { x };
+            Ok((0..l.rh).flat_map(|y| (0..l.rw).map(move |x| data[y * l.pw + column(x)])).collect())
+        };
+        Ok((plane(&self.config.outputs.log_depth)?, plane(&self.config.outputs.log_scale)?))
     }
 }
 
@@ -261,36 +316,19 @@ impl Fusion for OnnxFusion {
             return Err(Error::invalid("target", "empty image"));
         }
         let l = Layout::new(w, h, &self.config);
-        let (rgb, proposals, s) = self.inputs(target, slots, &l);
-        let model_err = |what: &str, e: &dyn std::fmt::Display| Error::Internal(format!("fusion model {}: {what}: {e}", self.model.display()));
-        let rgb = Tensor::from_array(([1, 3, l.ph, l.pw], rgb)).map_err(|e| model_err("input", &e))?;
-        let props = Tensor::from_array(([1, 2 * SLOTS, l.ph, l.pw], proposals)).map_err(|e| model_err("input", &e))?;
-        let mut inputs = vec![
-            (Cow::from(self.config.inputs.rgb.as_str()), SessionInputValue::from(rgb)),
-            (Cow::from(self.config.inputs.proposals.as_str()), SessionInputValue::from(props)),
-        ];
-        if let Some(name) = &self.config.inputs.log_s {
-            let log_s = Tensor::from_array(([1usize, 1], vec![s.ln()])).map_err(|e| model_err("input", &e))?;
-            inputs.push((Cow::from(name.as_str()), SessionInputValue::from(log_s)));
+        let inputs = self.reduced(target, slots, &l);
+        let (mut log_depth, mut log_scale) = self.run(&inputs, &l, false)?;
+        if self.flip_average {
+            // The network was trained on mirrored inputs too; the mean of its two answers
+            // (log-depth, and the Laplace scale b) is the estimate.
+            let (mirror_depth, mirror_scale) = self.run(&inputs, &l, true)?;
+            log_depth.iter_mut().zip(&mirror_depth).for_each(|(a, b)| *a = 0.5 * (*a + b));
+            log_scale.iter_mut().zip(&mirror_scale).for_each(|(a, b)| *a = (0.5 * (a.clamp(-30.0, 30.0).exp() + b.clamp(-30.0, 30.0).exp())).ln());
         }
-        let (log_depth, log_scale) = {
-            let mut session = self.pool.checkout();
-            let outputs = session.run(inputs).map_err(|e| model_err("run", &e))?;
-            let plane = |name: &str| -> Result<Vec<f32>> {
-                let value = outputs.get(name).ok_or_else(|| Error::Internal(format!("fusion model: no output `{name}`")))?;
-                let (shape, data) = value.try_extract_tensor::<f32>().map_err(|e| model_err("output", &e))?;
-                if shape[..] != [1, 1, l.ph as i64, l.pw as i64] {
-                    return Err(model_err("output", &format!("`{name}` has shape {shape:?}, expected [1, 1, {}, {}]", l.ph, l.pw)));
-                }
-                // Crop the padding.
-                Ok((0..l.rh).flat_map(|y| data[y * l.pw..y * l.pw + l.rw].iter().copied()).collect())
-            };
-            (plane(&self.config.outputs.log_depth)?, plane(&self.config.outputs.log_scale)?)
-        };
         let log_depth = resize_bilinear(&log_depth, l.rw, l.rh, w, h);
         let log_scale = resize_bilinear(&log_scale, l.rw, l.rh, w, h);
         let tau = self.config.confidence_tau;
-        let depth = log_depth.iter().map(|&x| s * x.clamp(-30.0, 30.0).exp()).collect();
+        let depth = log_depth.iter().map(|&x| inputs.s * x.clamp(-30.0, 30.0).exp()).collect();
         let confidence = log_scale.iter().map(|&lb| 1.0 - (-tau / lb.clamp(-30.0, 30.0).exp()).exp()).collect();
         Ok(Proposal { depth: Grid { width: w, height: h, data: depth }, confidence: Grid { width: w, height: h, data: confidence } })
     }
@@ -323,9 +361,12 @@ mod tests {
         assert_eq!(v, vec![(1.0 + 3.0 + 14.0) / 4.0, 20.0]);
         assert_eq!(w, vec![1.0, 0.5]);
         let mut padded = Vec::new();
-        pad(&v, &l, false, &mut padded);
+        pad(&v, &l, false, false, &mut padded);
         assert_eq!(&padded[..4], &[4.5, 20.0, 0.0, 0.0]);
         assert!(padded[4..].iter().all(|&x| x == 0.0));
+        let mut mirrored = Vec::new();
+        pad(&v, &l, true, true, &mut mirrored);
+        assert_eq!(mirrored, [[20.0, 4.5, 4.5, 4.5]; 4].concat(), "mirrored, then the new edge replicated");
     }
 
     #[test]

@@ -14,6 +14,18 @@ pub fn data_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data")
 }
 
+/// `relative` under `../shared/data` (the larger data beside the checkout), or `None`,
+/// saying that the test is skipped, where it is absent.
+pub fn shared_data(relative: &str) -> Option<PathBuf> {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data").join(relative);
+    if path.exists() {
+        Some(path)
+    } else {
+        println!("skipped: {} is absent (shared data not available here)", path.display());
+        None
+    }
+}
+
 pub struct GoldenCase {
     pub dir: PathBuf,
     pub camera: Value,
