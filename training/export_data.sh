@@ -12,12 +12,13 @@
 # 7-Scenes 200-299. The output is generated data: keep it out of the repository
 # (7-Scenes is licensed for non-commercial research use only).
 # Every real target is exported DRAWS times, each with its own draw of the pose noise;
-# for a share AT_MAX of the targets every source moves by exactly 1 deg / 5 cm (the
-# benches' protocol), for the others by magnitudes uniform up to that; the refinement uses a 1 deg rotation prior (the noise's rotation bound; see README
+# the magnitudes are uniform up to 1 deg / 5 cm (AT_MAX: the share of targets whose
+# sources all move by exactly that, the benches' protocol; 0.5 was tried and made the
+# network's metric scale worse, README "Fusion"); the refinement uses a 1 deg rotation prior (the noise's rotation bound; see README
 # "Pose refinement with a rotation prior"), as `bench fusion` does.
 # Environment: FLOWDEPTH_BIN (default: target/release/flowdepth), DATA (default
 # FLOWDEPTH_DATA, else ../shared/data),
-# SEED (1), SYNTHETIC (600 samples), DRAWS (3), AT_MAX (0.5), THREADS (2).
+# SEED (1), SYNTHETIC (600 samples), DRAWS (2), AT_MAX (0), THREADS (2).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
@@ -26,8 +27,8 @@ data="${DATA:-${FLOWDEPTH_DATA:-../shared/data}}"
 seed="${SEED:-1}"
 threads="${THREADS:-2}"
 which="${1:-train}"
-draws="${DRAWS:-3}"
-at_max="${AT_MAX:-0.5}"
+draws="${DRAWS:-2}"
+at_max="${AT_MAX:-0}"
 repeat() { for _ in $(seq "$draws"); do printf -- '--source\n%s\n' "$@"; done; }
 case "$which" in
     train)

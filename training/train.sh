@@ -62,7 +62,7 @@ fi
 # them only oversubscribes the 2 cores).
 OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS="$threads" /usr/bin/python3 training/train_fusion.py \
     --data "$data/train" --out models --run "$run" --steps "$steps" --seed "$seed" --threads "$threads" \
-    --data-command "SEED=$seed training/export_data.sh train (flowdepth export-fusion-data, SYNTHETIC=${SYNTHETIC:-600}, DRAWS=${DRAWS:-3}, AT_MAX=${AT_MAX:-0.5})" \
+    --data-command "SEED=$seed training/export_data.sh train (flowdepth export-fusion-data, SYNTHETIC=${SYNTHETIC:-600}, DRAWS=${DRAWS:-2}, AT_MAX=${AT_MAX:-0})" \
     --train-command "$invocation"
 .venv/bin/python training/check_onnx.py models/fusion.onnx --reference "$run/reference.npz" --latency --threads "$threads" --json "$run/check.json"
 .venv/bin/python training/probe_rust.py "$FLOWDEPTH_BIN" --model models/fusion.onnx | tee "$run/probe.json"

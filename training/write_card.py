@@ -156,12 +156,14 @@ def main():
             w(f"| {key} | {lic[key][0]} | {samples[key]['train']} | {samples[key]['validation']} | {lic[key][1]} |")
     w("")
     w("Every sample is made by flowdepth itself (`flowdepth export-fusion-data`): built-in flow (medium preset), "
-      f"source poses perturbed by 1 deg / 5 cm: for a share {exp.get('pose_noise_at_max', 0.0):g} of the targets (drawn) every source by exactly that "
-      "(the benches' protocol), for the others by magnitudes uniform up to it (seeded; each real target exported "
+      + (f"source poses perturbed by 1 deg / 5 cm: for a share {exp['pose_noise_at_max']:g} of the targets (drawn) every source by exactly that "
+         "(the benches' protocol), for the others by magnitudes uniform up to it (seeded; " if exp.get("pose_noise_at_max") else
+         "source poses perturbed by up to 1 deg / 5 cm (uniform, seeded; ")
+      + "each real target exported "
       f"{exp.get('draws', 1)} time(s), each with its own draw), pose refinement with a 1 deg rotation prior (README \"Pose refinement with a rotation prior\"), flow-to-depth; so the network "
       "sees the real errors of the proposals. **Held out, never trained on or used for model selection:** 7-Scenes "
-      "redkitchen 200-299 and ICL-NUIM 150-210. Validation (monitoring only, no selection: the final weights are "
-      f"used): {data['validation']}. The exported data lives outside the repository's "
+      "redkitchen 200-299 and ICL-NUIM 150-210. Validation (never trained on; it monitors the run, whose final weights are used, and is "
+      f"what runs are compared on, never the held-out frames): {data['validation']}. The exported data lives outside the repository's "
       f"tracked files (`{os.path.dirname(os.path.abspath(args.run.rstrip('/'))).rsplit('/runs', 1)[0]}/`); no 7-Scenes data is committed.\n")
     w("Licence note: the weights were trained on 7-Scenes frames, whose terms allow non-commercial research use only; "
       "treat the model under the same restriction.\n")
