@@ -166,7 +166,7 @@ def compare(binary, tmp, model, config, window, name, label, depth_tol, conf_tol
     rgb = cv2.cvtColor(cv2.imread(os.path.join(tmp, f"{name}.png"), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
     h, w, _ = rgb.shape
     session = C.session(ort, model, 2)
-    s = C.proposal_scale(slots)
+    s = C.proposal_scale(slots) or 1.0  # the s the contract uses (1 without confident depth)
     depth, conf = C.fuse(session, config, rgb, slots)
     rust_depth = np.load(os.path.join(out, f"{name}.depth.npy"))
     rust_conf = np.load(os.path.join(out, f"{name}.conf.npy"))

@@ -210,7 +210,7 @@ fn used_pixels(pred: &ScalarMap, gt: &ScalarMap, settings: &EvalSettings) -> Res
 
 /// The ground-truth pixels that count: inside the crop, depth in (min_depth, max_depth);
 /// their row-major indices and depths. A pixel is then used where the prediction is > 0.
-pub fn counted_gt<'a>(gt: &'a ScalarMap, settings: &'a EvalSettings) -> impl Iterator<Item = (usize, f64)> + 'a {
+pub(crate) fn counted_gt<'a>(gt: &'a ScalarMap, settings: &'a EvalSettings) -> impl Iterator<Item = (usize, f64)> + 'a {
     let (rows, cols) = settings.crop.window(gt.width, gt.height);
     rows.flat_map(move |r| cols.clone().map(move |c| r * gt.width + c))
         .map(|i| (i, f64::from(gt.data[i])))
