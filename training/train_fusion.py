@@ -67,7 +67,6 @@ CROP = (128, 160)
 # ln(d) histogram bins for the scale s of samples with a simulated external proposal.
 HIST_LO, HIST_HI, HIST_BINS = -7.0, 7.0, 5600
 HIST_EDGES = np.linspace(HIST_LO, HIST_HI, HIST_BINS + 1)
-HIST_BIN = (HIST_HI - HIST_LO) / HIST_BINS
 # Probabilities of the input simulation.
 P_KEEP_FLOW = 0.8
 P_DROP_ALL = 0.1
@@ -104,28 +103,6 @@ def median_from_histogram(counts):
     return float(math.exp(HIST_EDGES[b] + frac * (HIST_EDGES[1] - HIST_EDGES[0])))
 
 
-def shifted(counts, shift):
-    """The histogram of ln d + shift: `counts` moved by whole bins, zero-filled."""
-    k = int(round(shift / HIST_BIN))
-    out = np.zeros_like(counts)
-    if k >= 0:
-        out[k:] = counts[:counts.size - k]
-    else:
-        out[:k] = counts[-k:]
-    return out
-
-
-def scale_error(depth, conf, gt):
-    """ln of a proposal's global scale error: the upper median of ln d - ln d_gt over the
-    pixels the contract's s would use (confidence >= 0.5, else >= 0.05) that have ground
-    truth; None without any."""
-    for t in C.SCALE_THRESHOLDS:
-        m = (depth > 0) & (conf >= t) & (gt > 0)
-        if m.any():
-            return C.upper_median(np.log(depth[m]) - np.log(gt[m]))
-    return None
-
-
 def load_sample(root, entry):
     """One export sample at network resolution, with what the per-step simulation needs."""
     sid, h, w = entry["id"], entry["height"], entry["width"]
@@ -135,13 +112,11 @@ def load_sample(root, entry):
     used = [k for k in range(C.SLOTS) if (slots[k, 0] > 0).any()]
     flow = []
     hists = []
-    errors = []
     for k in used:
         d, c = slots[k, 0], slots[k, 1]
         ld, cf = C.reduce_slot_log(d, c, DOWNSAMPLE)
         flow.append((ld, cf))
         hists.append({t: histogram(np.log(d[(d > 0) & (c >= t)])) for t in C.SCALE_THRESHOLDS})
-        errors.append(scale_error(d, c, gt))
     exact = {}
     for mask in range(1, 1 << len(used)):
         subset = tuple(i for i in range(len(used)) if mask >> i & 1)
@@ -154,7 +129,6 @@ def load_sample(root, entry):
         "gt": C.reduce_gt(gt, DOWNSAMPLE),
         "flow": flow,
         "hists": hists,
-        "scale_errors": errors,
         "exact_s": exact,
     }
 
@@ -228,19 +202,12 @@ def simulated_external(rng, gt):
     return ext.astype(np.float32), np.where(has, conf, 0).astype(np.float32)
 
 
-def make_input(sample, rng, train=True, config=None, scale_pool=None):
+def make_input(sample, rng, train=True, config=None):
     """The network input of one sample: (rgb 3xHxW, proposals 8xHxW, gt_log 1xHxW, mask,
     ln s 1), padded to a multiple of PAD_MULTIPLE as the contract pads (rgb replicates the
     edge, proposals and ground truth are 0 there).
 
-    `config` fixes the simulation for validation: dict(keep=[...], externals=n, seed).
-    `scale_pool` (training): the ln scale errors of the flow proposals of the sample's
-    group; each kept flow slot's own scale error is replaced by one drawn from it (the
-    slot's depth times exp(drawn - own)). A sample is exported with one fixed draw of the
-    pose noise, so its proposals' scale errors are fixed too, and the network would learn
-    them per frame from the frame's appearance instead of learning to weigh the slots'
-    scales against each other and against the scene; drawn afresh at every step, they keep
-    the export's distribution but cannot be learnt by heart."""
+    `config` fixes the simulation for validation: dict(keep=[...], externals=n, seed)."""
     nflow = len(sample["flow"])
     if config is None:
         drop_all = rng.random() < P_DROP_ALL
@@ -252,12 +219,6 @@ def make_input(sample, rng, train=True, config=None, scale_pool=None):
     else:
         keep, n_ext, fixed = config["keep"], config["externals"], False
         keep = [i for i in keep if i < nflow]
-    shift = {i: 0.0 for i in keep}
-    if train and scale_pool is not None and scale_pool.size:
-        for i in keep:
-            own = sample["scale_errors"][i]
-            if own is not None:
-                shift[i] = float(scale_pool[int(rng.integers(scale_pool.size))]) - own
     gt = sample["gt"]
     h, w = gt.shape
     externals = []
@@ -275,12 +236,12 @@ def make_input(sample, rng, train=True, config=None, scale_pool=None):
     # The scale s.
     if not keep and not externals:
         s = 1.0  # as Rust: no proposal, s = 1 (the network sees ln s = 0 and must know the scale)
-    elif not externals and not any(shift.values()):
+    elif not externals:
         s = sample["exact_s"][tuple(keep)]
     else:
         s = None
         for t in C.SCALE_THRESHOLDS:
-            counts = sum((shifted(sample["hists"][i][t], shift[i]) for i in keep), np.zeros(HIST_BINS, np.int64))
+            counts = sum((sample["hists"][i][t] for i in keep), np.zeros(HIST_BINS, np.int64))
             for d, c in externals:
                 m = (d > 0) & (c >= t)
                 counts = counts + 4 * histogram(np.log(d[m]))
@@ -292,7 +253,7 @@ def make_input(sample, rng, train=True, config=None, scale_pool=None):
     prop = np.zeros((2 * C.SLOTS, h, w), np.float32)
     for i, pos in zip(keep, flow_pos):
         ld, cf = sample["flow"][i]
-        prop[2 * pos] = np.where(cf > 0, ld + np.float32(shift[i]) - ln_s, 0)
+        prop[2 * pos] = np.where(cf > 0, ld - ln_s, 0)
         prop[2 * pos + 1] = cf
     for (d, c), pos in zip(externals, ext_pos):
         prop[2 * pos] = np.where((d > 0) & (c > 0), np.log(np.where(d > 0, d, 1)) - ln_s, 0)
@@ -330,8 +291,8 @@ def colour_jitter(rng, rgb):
     return np.clip(x, 0, 1).astype(np.float32)
 
 
-def batch(samples, rng, train=True, configs=None, scale_pool=None):
-    items = [make_input(s, rng, train, None if configs is None else configs[i], scale_pool) for i, s in enumerate(samples)]
+def batch(samples, rng, train=True, configs=None):
+    items = [make_input(s, rng, train, None if configs is None else configs[i]) for i, s in enumerate(samples)]
     rgb, prop, gt_log, mask, log_s = [torch.from_numpy(np.stack([it[j] for it in items])) for j in range(5)]
     return rgb, prop, log_s, gt_log, mask
 
@@ -523,9 +484,6 @@ def main():
     for s in train:
         groups.setdefault(group_of(s), []).append(s)
     names = sorted(groups)
-    scale_pools = {g: np.array([e for smp in groups[g] for e in smp["scale_errors"] if e is not None], np.float64) for g in names}
-    print("flow proposals' ln scale errors (re-drawn per step), median |e|: "
-          + ", ".join(f"{g} {np.median(np.abs(scale_pools[g])) if scale_pools[g].size else float('nan'):.3f} ({scale_pools[g].size})" for g in names), flush=True)
     weights = np.array([GROUP_WEIGHTS.get(g, 0.1) for g in names])
     weights = weights / weights.sum()
     counts = {}
@@ -552,10 +510,9 @@ def main():
     for step in range(args.steps):
         for g in opt.param_groups:
             g["lr"] = lr_at(step)
-        name = names[int(rng.choice(len(names), p=weights))]
-        group = groups[name]
+        group = groups[names[int(rng.choice(len(names), p=weights))]]
         picks = [group[int(i)] for i in rng.integers(0, len(group), args.batch)]
-        rgb, prop, log_s, gt_log, mask = batch(picks, rng, scale_pool=scale_pools[name])
+        rgb, prop, log_s, gt_log, mask = batch(picks, rng)
         rgb, prop = rgb.contiguous(memory_format=torch.channels_last), prop.contiguous(memory_format=torch.channels_last)
         total, parts = losses(net, rgb, prop, log_s, gt_log, mask)
         opt.zero_grad()
