@@ -66,6 +66,26 @@ def simulated_external(gt, rng):
     return out
 
 
+def read_sample(root, entry):
+    """One sample of an export folder: (rgb H x W x 3 uint8, ground truth, the used slots as
+    (depth, confidence) pairs)."""
+    sid, h, w = entry["id"], entry["height"], entry["width"]
+    rgb = cv2.cvtColor(cv2.imread(os.path.join(root, sid, "rgb.png"), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    gt = np.load(os.path.join(root, sid, "gt.npy"))
+    slots = C.read_npy_slots(os.path.join(root, sid, "slots.npy"), h, w)
+    return rgb, gt, [(slots[k, 0], slots[k, 1]) for k in range(entry["slots_used"])]
+
+
+def confidence_deciles(conf_err, edges=False):
+    """Mean abs_rel by decile of confidence (low to high) of the pixels of all images:
+    `conf_err`, per image an N x 2 array of (confidence, abs_rel); with `edges` also each
+    decile's lowest confidence."""
+    ce = np.concatenate(conf_err)
+    parts = np.array_split(ce[np.argsort(ce[:, 0], kind="stable")], 10)
+    deciles = [float(c[:, 1].mean()) for c in parts]
+    return (deciles, [float(c[0, 0]) for c in parts]) if edges else deciles
+
+
 def mean_rows(rows):
     keys = [k for k in rows[0] if k != "pixels"]
     return {k: float(np.mean([r[k] for r in rows])) for k in keys} | {"images": len(rows)}
@@ -91,11 +111,7 @@ def main():
         return C.fuse(sess, config, rgb, slots)
 
     for e in index["samples"]:
-        sid, h, w = e["id"], e["height"], e["width"]
-        rgb = cv2.cvtColor(cv2.imread(os.path.join(args.data, sid, "rgb.png"), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-        gt = np.load(os.path.join(args.data, sid, "gt.npy"))
-        all_slots = C.read_npy_slots(os.path.join(args.data, sid, "slots.npy"), h, w)
-        slots = [(all_slots[k, 0], all_slots[k, 1]) for k in range(e["slots_used"])]
+        rgb, gt, slots = read_sample(args.data, e)
         best = max(slots, key=lambda s: int((s[1] >= 0.5).sum()))
         best_depth = np.where(best[1] >= 0.5, best[0], 0)
         coverage.append(float(((best_depth > 0) & (gt > 0)).sum() / max(1, (gt > 0).sum())))
@@ -115,10 +131,7 @@ def main():
                 r = metrics(pred, gt, scaling == "median")
                 if r is not None:
                     rows[k][scaling].append(r)
-    ce = np.concatenate(conf_err)
-    ce = ce[np.argsort(ce[:, 0], kind="stable")]
-    deciles = [float(c[:, 1].mean()) for c in np.array_split(ce, 10)]
-    conf_edges = [float(c[0, 0]) for c in np.array_split(ce, 10)]
+    deciles, conf_edges = confidence_deciles(conf_err, edges=True)
     result = {
         "data": os.path.abspath(args.data),
         "model": os.path.abspath(args.model),

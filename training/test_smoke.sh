@@ -3,7 +3,8 @@
 # the given flowdepth binary, trains a few steps, exports ONNX, checks that the model loads
 # in ONNX Runtime with dynamic H/W and matches torch, that the sidecar is what
 # FusionModelConfig accepts, that contract.py agrees with its hand examples, and that
-# flowdepth runs the smoke model (and a probe model) exactly as contract.py does.
+# flowdepth runs the smoke model (and a probe model) exactly as contract.py does, and that
+# compare_validation.py scores it.
 #
 #   training/test_smoke.sh BIN        # BIN: a flowdepth binary, debug or release
 #   FLOWDEPTH_BIN=BIN training/test_smoke.sh
@@ -32,4 +33,6 @@ for f in fusion.onnx fusion.json fusion_loss.png; do
 done
 .venv/bin/python training/check_onnx.py "$tmp/models/fusion.onnx" --reference "$tmp/run/reference.npz" >/dev/null
 .venv/bin/python training/probe_rust.py "$bin" --model "$tmp/models/fusion.onnx" >/dev/null
+.venv/bin/python training/compare_validation.py --data "$tmp/data" --sequence synthetic --all "$tmp/models/fusion.onnx" \
+    | grep -q '| synthetic | 4 |' || { echo "test_smoke: compare_validation.py scored no sample" >&2; exit 1; }
 echo "training smoke test passed in $((SECONDS - start)) s"

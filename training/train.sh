@@ -7,7 +7,7 @@
 #
 # Needs: training/setup.sh (Debian python3-torch etc.; run here, idempotent) and
 # scripts/setup (.venv with onnxruntime, the ONNX Runtime library for flowdepth).
-# Environment: SEED (1), STEPS (25000), FUSION_DATA (out/fusion-data: generated data and
+# Environment: SEED (1), STEPS (30000), FUSION_DATA (out/fusion-data: generated data and
 # run folders, never in the repository), THREADS (2), and which flowdepth makes the data:
 # FLOWDEPTH_REV (default HEAD): that commit, extracted with `git archive` (read-only; the
 # working tree's uncommitted changes do not leak in) under $FUSION_DATA/src/<commit> and
@@ -17,7 +17,7 @@ set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 seed="${SEED:-1}"
-steps="${STEPS:-25000}"
+steps="${STEPS:-30000}"
 threads="${THREADS:-2}"
 data="${FUSION_DATA:-$root/out/fusion-data}"
 training/setup.sh

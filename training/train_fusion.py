@@ -3,7 +3,7 @@
 and writes `fusion.onnx`, its sidecar `fusion.json` and the loss curve `fusion_loss.png`.
 
     /usr/bin/python3 training/train_fusion.py --data out/fusion-data/train --out models \
-        --run out/fusion-data/runs/main --steps 25000 --seed 1 --threads 2
+        --run out/fusion-data/runs/main --steps 30000 --seed 1 --threads 2
 
 Everything follows the tensor contract of `src/fusion/onnx.rs` (numpy implementation:
 `contract.py`, checked against the Rust code by `probe_rust.py`): the network sees the
@@ -52,6 +52,7 @@ ROOT = os.path.dirname(HERE)
 sys.path.insert(0, HERE)
 import contract as C  # noqa: E402
 from fusion_net import DEFAULT_WIDTHS, ExportWrapper, FusionNet, parameter_count  # noqa: E402
+from splits import VAL_ICL_FROM, VAL_SEVEN_SCENES_FROM, VAL_SYNTHETIC_EVERY, is_validation  # noqa: E402
 
 DOWNSAMPLE = 2
 PAD_MULTIPLE = 16
@@ -74,10 +75,6 @@ P_EXTERNAL = 0.5
 P_SECOND_EXTERNAL = 0.3
 P_FIXED_PLACEMENT = 0.25
 P_NO_CONFIDENCE = 0.5
-# Which part of the training-range data is held out for monitoring (never the test frames).
-VAL_SEVEN_SCENES_FROM = 180
-VAL_ICL_FROM = 130
-VAL_SYNTHETIC_EVERY = 20
 # Sampling weights of the size groups.
 GROUP_WEIGHTS = {"seven_scenes": 0.40, "icl_nuim": 0.25, "synthetic_indoor": 0.15, "synthetic_outdoor": 0.20}
 
@@ -137,16 +134,6 @@ def group_of(sample):
     if sample["source"] != "synthetic":
         return sample["source"]
     return "synthetic_outdoor" if sample["rgb"].shape[1] < sample["rgb"].shape[2] / 2 else "synthetic_indoor"
-
-
-def is_validation(entry):
-    sid = entry["id"]
-    number = int(sid.rsplit("_", 1)[1])
-    if entry["source"] == "seven_scenes":
-        return number >= VAL_SEVEN_SCENES_FROM
-    if entry["source"] == "icl_nuim":
-        return number >= VAL_ICL_FROM
-    return number % VAL_SYNTHETIC_EVERY == VAL_SYNTHETIC_EVERY - 1
 
 
 def box_blur_valid(plane, valid, radius):
@@ -442,7 +429,7 @@ def main():
     p.add_argument("--data", required=True, help="export-fusion-data folder (index.json)")
     p.add_argument("--out", default=os.path.join(ROOT, "models"), help="where fusion.onnx/.json/_loss.png go")
     p.add_argument("--run", required=True, help="run folder: log, checkpoint, reference outputs")
-    p.add_argument("--steps", type=int, default=25000)
+    p.add_argument("--steps", type=int, default=30000)
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--batch", type=int, default=4)
@@ -570,7 +557,7 @@ def main():
                 "synthetic": "flowdepth's procedural streets and rooms (src/synthetic.rs)",
             },
             "held_out_never_trained_on": "7-Scenes redkitchen 200-299, ICL-NUIM livingroom1 150-210",
-            "validation": f"monitoring only: 7-Scenes targets >= {VAL_SEVEN_SCENES_FROM}, ICL-NUIM >= {VAL_ICL_FROM}, every {VAL_SYNTHETIC_EVERY}th synthetic" if not args.smoke else "smoke: the last 2 samples",
+            "validation": f"monitoring, and the choice between runs (compare_validation.py): 7-Scenes targets >= {VAL_SEVEN_SCENES_FROM}, ICL-NUIM >= {VAL_ICL_FROM}, every {VAL_SYNTHETIC_EVERY}th synthetic" if not args.smoke else "smoke: the last 2 samples",
         },
         "seed": args.seed,
         "steps": args.steps,

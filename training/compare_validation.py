@@ -1,0 +1,66 @@
+"""Choosing between training runs: every model fuses the validation samples of a training
+export (splits.is_validation: 7-Scenes redkitchen 180-199 and ICL-NUIM 130-149; never
+trained on, and not the held-out frames) exactly as flowdepth does (contract.fuse, flip
+average on unless --no-flip), scored against the full-resolution ground truth as
+eval_heldout.py scores (indoor range, metric and median-scaled). Per model and sequence:
+mean abs_rel, the mean ln ratio of fused to true depth (median per image: the global scale
+bias), and the mean abs_rel by decile of the fused confidence with its count of
+inversions. The held-out frames only report; this table decides.
+
+    .venv/bin/python training/compare_validation.py --data out/fusion-data/train models/fusion.onnx OTHER.onnx
+"""
+
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+import onnxruntime as ort
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+import contract as C  # noqa: E402
+from eval_heldout import MAX_DEPTH, MIN_DEPTH, confidence_deciles, metrics, read_sample  # noqa: E402
+from splits import is_validation  # noqa: E402
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", required=True, help="a training export (export_data.sh train)")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--no-flip", action="store_true", help="one network run per image (flowdepth --fusion-flip-average false)")
+    p.add_argument("--sequence", action="append", help="an export source to score, one row each (repeatable; default seven_scenes and icl_nuim)")
+    p.add_argument("--all", action="store_true", help="every sample of those sources, not only validation (the CI smoke test)")
+    p.add_argument("models", nargs="+")
+    args = p.parse_args()
+    sequences = args.sequence or ["seven_scenes", "icl_nuim"]
+    index = json.load(open(os.path.join(args.data, "index.json")))
+    samples = [e for e in index["samples"] if e["source"] in sequences and (args.all or is_validation(e))]
+    print("| model | sequence | images | abs_rel | abs_rel (median-scaled) | mean ln bias | decile inversions | abs_rel by confidence decile (low to high) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for model in args.models:
+        config = json.load(open(os.path.splitext(model)[0] + ".json"))
+        sess = C.session(ort, model, args.threads)
+        for sequence in sequences:
+            scores, bias, conf_err = {"metric": [], "median": []}, [], []
+            for e in (e for e in samples if e["source"] == sequence):
+                rgb, gt, slots = read_sample(args.data, e)
+                depth, conf = C.fuse(sess, config, rgb, slots, flip_average=not args.no_flip)
+                m = (gt > MIN_DEPTH) & (gt < MAX_DEPTH)
+                if not m.any():
+                    continue
+                for scaling in scores:
+                    scores[scaling].append(metrics(depth, gt, scaling == "median")["abs_rel"])
+                bias.append(float(np.median(np.log(depth[m] / gt[m]))))
+                conf_err.append(np.stack([conf[m], np.abs(depth[m] - gt[m]) / gt[m]], 1))
+            if not bias:
+                continue
+            deciles = confidence_deciles(conf_err)
+            inversions = sum(b > a for a, b in zip(deciles, deciles[1:]))
+            print(f"| {model} | {sequence} | {len(bias)} | {np.mean(scores['metric']):.4f} | {np.mean(scores['median']):.4f} | "
+                  f"{np.mean(bias):+.4f} | {inversions} | {' '.join(f'{d:.3f}' for d in deciles)} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
