@@ -21,8 +21,9 @@ import onnxruntime as ort
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 import contract as C  # noqa: E402
-from eval_heldout import MAX_DEPTH, MIN_DEPTH, confidence_deciles, metrics, read_sample  # noqa: E402
+from eval_heldout import MAX_DEPTH, MIN_DEPTH, confidence_deciles, confidence_errors, metrics, read_sample  # noqa: E402
 from splits import is_validation  # noqa: E402
+from write_card import inversions  # noqa: E402
 
 
 def main():
@@ -53,13 +54,12 @@ def main():
                 for scaling in scores:
                     scores[scaling].append(metrics(depth, gt, scaling == "median")["abs_rel"])
                 bias.append(float(np.median(np.log(depth[m] / gt[m]))))
-                conf_err.append(np.stack([conf[m], np.abs(depth[m] - gt[m]) / gt[m]], 1))
+                conf_err.append(confidence_errors(depth, conf, gt))
             if not bias:
                 continue
             deciles = confidence_deciles(conf_err)
-            inversions = sum(b > a for a, b in zip(deciles, deciles[1:]))
             print(f"| {model} | {sequence} | {len(bias)} | {np.mean(scores['metric']):.4f} | {np.mean(scores['median']):.4f} | "
-                  f"{np.mean(bias):+.4f} | {inversions} | {' '.join(f'{d:.3f}' for d in deciles)} |", flush=True)
+                  f"{np.mean(bias):+.4f} | {inversions(deciles)} | {' '.join(f'{d:.3f}' for d in deciles)} |", flush=True)
 
 
 if __name__ == "__main__":

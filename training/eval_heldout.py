@@ -76,6 +76,12 @@ def read_sample(root, entry):
     return rgb, gt, [(slots[k, 0], slots[k, 1]) for k in range(entry["slots_used"])]
 
 
+def confidence_errors(depth, conf, gt):
+    """The (confidence, abs_rel) pairs of an image's pixels with ground truth in range: N x 2."""
+    m = (gt > MIN_DEPTH) & (gt < MAX_DEPTH)
+    return np.stack([conf[m], np.abs(depth[m] - gt[m]) / gt[m]], 1)
+
+
 def confidence_deciles(conf_err, edges=False):
     """Mean abs_rel by decile of confidence (low to high) of the pixels of all images:
     `conf_err`, per image an N x 2 array of (confidence, abs_rel); with `edges` also each
@@ -124,8 +130,7 @@ def main():
         }
         depth, conf = fuse(rgb, slots)
         preds["network"] = depth
-        m = (gt > MIN_DEPTH) & (gt < MAX_DEPTH)
-        conf_err.append(np.stack([conf[m], np.abs(depth[m] - gt[m]) / gt[m]], 1))
+        conf_err.append(confidence_errors(depth, conf, gt))
         for k, pred in preds.items():
             for scaling in ("metric", "median"):
                 r = metrics(pred, gt, scaling == "median")
