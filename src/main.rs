@@ -88,6 +88,9 @@ enum Command {
         /// degrees (default: no prior).
         #[arg(long)]
         rotation_prior_deg: Option<f64>,
+        /// Sources per side (the pipeline option `sources_per_side`).
+        #[arg(long, default_value_t = 1)]
+        sources_per_side: usize,
         #[arg(long, default_value_t = 0)]
         seed: u64,
         #[command(flatten)]
@@ -151,6 +154,13 @@ enum BenchCommand {
         /// Every STEP-th frame is a target.
         #[arg(long, default_value_t = 2)]
         step: usize,
+        /// Sources per side (the pipeline option `sources_per_side`).
+        #[arg(long, default_value_t = 1)]
+        sources_per_side: usize,
+        /// Which frames: the held-out ones, or the validation frames of the training range
+        /// (for choosing between models and settings without looking at the held-out ones).
+        #[arg(long, value_enum, default_value_t = bench::fusion::Split::Heldout)]
+        split: bench::fusion::Split,
         #[command(flatten)]
         fusion: FusionArgs,
     },
@@ -186,9 +196,9 @@ fn main() -> ExitCode {
         Command::Flow { a, b, out, viz, flow: args } => {
             args.estimator(threads).and_then(|e| flow(&a, &b, &out, viz.as_deref(), &e))
         }
-        Command::ExportFusionData { out, sources, pose_noise, pose_noise_at_max, rotation_prior_deg, seed, flow } => {
+        Command::ExportFusionData { out, sources, pose_noise, pose_noise_at_max, rotation_prior_deg, sources_per_side, seed, flow } => {
             let refine = RefineOptions { rotation_prior_deg, ..RefineOptions::default() };
-            refine.validate().and_then(|()| flow.estimator(threads)).and_then(|e| export_fusion_data(&out, &sources, pose_noise, pose_noise_at_max, refine, seed, &e))
+            refine.validate().and_then(|()| flow.estimator(threads)).and_then(|e| export_fusion_data(&out, &sources, pose_noise, pose_noise_at_max, refine, sources_per_side, seed, &e))
         }
         Command::Serve(args) => flowdepth::api::serve(args, threads),
         Command::Eval(cli) => flowdepth::eval::cli::main(&cli, threads),
@@ -197,8 +207,9 @@ fn main() -> ExitCode {
             bench::geometry::run(threads, runs).map(|report| print!("{report}"))
         }
         Command::Bench { which: BenchCommand::Flow { data, runs } } => bench::flow::run(&data, threads, runs).map(|_| ()),
-        Command::Bench { which: BenchCommand::Fusion { data, step, fusion } } => fusion.fusions(threads, None).and_then(|f| {
-            bench::fusion::run(&data, &BuiltinFlow::new(Preset::Medium), f.network(), step.max(1)).map(|report| print!("{report}"))
+        Command::Bench { which: BenchCommand::Fusion { data, step, sources_per_side, split, fusion } } => fusion.fusions(threads, None).and_then(|f| {
+            let settings = bench::fusion::Settings { step: step.max(1), sources_per_side, split };
+            bench::fusion::run(&data, &BuiltinFlow::new(Preset::Medium), f.network(), &settings).map(|report| print!("{report}"))
         }),
         Command::Bench { which: BenchCommand::Pipeline { runs, fusion } } => fusion.fusions(threads, None).and_then(|f| {
             bench::pipeline::run(&BuiltinFlow::new(Preset::Medium), &f, runs.max(1)).map(|report| print!("{report}"))
@@ -251,7 +262,17 @@ fn parse_share(s: &str) -> Result<f64, String> {
     s.trim().parse::<f64>().ok().filter(|v| (0.0..=1.0).contains(v)).ok_or_else(|| format!("{s:?} is not a number from 0 to 1"))
 }
 
-fn export_fusion_data(out: &Path, specs: &[String], noise: PoseNoise, at_max_share: f64, refine: RefineOptions, seed: u64, flows: &dyn FlowProvider) -> flowdepth::Result<()> {
+#[allow(clippy::too_many_arguments)]
+fn export_fusion_data(
+    out: &Path,
+    specs: &[String],
+    noise: PoseNoise,
+    at_max_share: f64,
+    refine: RefineOptions,
+    sources_per_side: usize,
+    seed: u64,
+    flows: &dyn FlowProvider,
+) -> flowdepth::Result<()> {
     let bad = |spec: &str, why: &str| Error::invalid("--source", format!("{spec:?}: {why}"));
     let range = |spec: &str, r: &str| match Selection::parse_frames(r) {
         Ok(Selection::Frames { start, end }) => Ok(start..end),
@@ -287,7 +308,7 @@ fn export_fusion_data(out: &Path, specs: &[String], noise: PoseNoise, at_max_sha
         .map(|(label, sequence, targets)| ExportSource::Sequence { label, sequence, targets: targets.clone() })
         .collect();
     sources.extend(synthetic.into_iter().map(|count| ExportSource::Synthetic { count }));
-    let settings = ExportSettings { flows, noise, at_max_share, seed, refine: Some(refine) };
+    let settings = ExportSettings { flows, noise, at_max_share, seed, refine: Some(refine), sources_per_side };
     let n = fusion_data::export(out, &sources, &settings)?;
     println!("wrote {n} samples to {}", out.display());
     Ok(())

@@ -9,6 +9,7 @@
 use std::collections::BTreeMap;
 use std::time::Instant;
 
+use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
 use crate::camera::{Intrinsics, Pose, centre, relative_pose};
@@ -38,6 +39,9 @@ pub struct Options {
     pub min_baseline_m: Option<f64>,
     /// The paper's threshold by scene: outdoor 0.8 m, indoor 0.12 m.
     pub scene: ScenePreset,
+    /// Sources per side, 1 (the paper) or 2 (the second beyond 2 T, [`crate::select`]); the
+    /// second ones only take slots that external proposals leave free.
+    pub sources_per_side: usize,
     /// Confidence scale in pixels at the target's own width; default 20 * width / 1242.
     pub sigma: Option<f64>,
     /// Refine each relative pose before computing its proposal (paper eq. 4).
@@ -53,6 +57,7 @@ impl Default for Options {
         Options {
             min_baseline_m: None,
             scene: ScenePreset::Outdoor,
+            sources_per_side: 1,
             sigma: None,
             refine: true,
             refine_options: RefineOptions::default(),
@@ -66,11 +71,19 @@ impl Options {
         self.min_baseline_m.unwrap_or_else(|| self.scene.min_baseline_m())
     }
 
-    fn validate(&self) -> Result<()> {
+    /// The sources of `target` among the camera centres of a window, by these options.
+    pub fn sources(&self, centres: &[Vector3<f64>], target: usize) -> Sources {
+        select_sources(centres, target, self.threshold_m(), self.sources_per_side)
+    }
+
+    pub fn validate(&self) -> Result<()> {
         if let Some(t) = self.min_baseline_m {
             if !(t.is_finite() && t >= 0.0) {
                 return Err(Error::invalid("options.min_baseline_m", format!("must be a finite number >= 0, got {t}")));
             }
+        }
+        if !(1..=SLOTS / 2).contains(&self.sources_per_side) {
+            return Err(Error::invalid("options.sources_per_side", format!("must be 1 or {}, got {}", SLOTS / 2, self.sources_per_side)));
         }
         if let Some(s) = self.sigma {
             if !(s.is_finite() && s > 0.0) {
@@ -188,7 +201,7 @@ pub fn plan(frames: &[Frame], targets: Option<&[usize]>, options: &Options) -> R
     let threshold = options.threshold_m();
     let Some(targets) = targets else {
         let all: Vec<_> = (0..frames.len())
-            .map(|t| (t, select_sources(&centres, t, threshold)))
+            .map(|t| (t, options.sources(&centres, t)))
             .filter(|(_, s)| !s.is_empty())
             .collect();
         if all.is_empty() {
@@ -212,7 +225,7 @@ pub fn plan(frames: &[Frame], targets: Option<&[usize]>, options: &Options) -> R
             if targets[..i].contains(&t) {
                 return Err(Error::invalid(format!("targets[{i}]"), format!("frame '{}' is listed twice", frames[t].name)));
             }
-            let sources = select_sources(&centres, t, threshold);
+            let sources = options.sources(&centres, t);
             if sources.is_empty() {
                 let farthest = centres.iter().map(|c| (c - centres[t]).norm()).fold(0.0f64, f64::max);
                 return Err(Error::invalid(
@@ -230,14 +243,17 @@ pub fn plan(frames: &[Frame], targets: Option<&[usize]>, options: &Options) -> R
 
 /// Runs the pipeline on every planned target.
 pub fn estimate(request: &Request, flows: &dyn FlowProvider, fusions: &Fusions) -> Result<Vec<TargetResult>> {
-    let plan = plan(request.frames, request.targets, request.options)?;
+    let mut plan = plan(request.frames, request.targets, request.options)?;
     for (&target, proposals) in request.external {
         check_external(request.frames, target, proposals)?;
     }
-    // Every target's slots are checked before any flow is computed.
-    for (target, sources) in &plan {
-        let (n_sources, n_external) = (sources.frames().count(), request.external.get(target).map_or(0, Vec::len));
-        if n_sources + n_external > SLOTS {
+    // Every target's slots are checked before any flow is computed; extra sources give
+    // way to external proposals.
+    for (target, sources) in &mut plan {
+        let target = *target;
+        let n_external = request.external.get(&target).map_or(0, Vec::len);
+        if !sources.limit(SLOTS.saturating_sub(n_external)) {
+            let n_sources = sources.len();
             return Err(Error::invalid(
                 format!("frames[{target}].proposals"),
                 format!("{n_sources} flow proposals and {n_external} external ones exceed the {SLOTS} proposal slots"),
@@ -269,7 +285,7 @@ fn estimate_target(
     let mut timings = Timings::default();
     let mut flow_slots = Vec::new();
     let mut results = Vec::new();
-    for (source, direction) in sources.back.map(|s| (s, Direction::Back)).into_iter().chain(sources.fwd.map(|s| (s, Direction::Fwd))) {
+    for (source, direction) in sources.back.iter().map(|&s| (s, Direction::Back)).chain(sources.fwd.iter().map(|&s| (s, Direction::Fwd))) {
         let sf = &frames[source];
         let t_ts_initial = relative_pose(&tf.c2w, &sf.c2w);
         let prior = PosePrior { k_target: tf.intrinsics, k_source: sf.intrinsics, t_ts: t_ts_initial };

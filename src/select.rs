@@ -1,5 +1,9 @@
 //! Source-frame selection (paper sec. IV-A): for target t the sources are t - k1 and
 //! t + k2 for the smallest k1, k2 >= 1 with camera baseline |O_s - O_t| > T.
+//!
+//! With more than one source per side (an extension beyond the paper, to fill the
+//! fusion network's proposal slots), the j-th source on a side is the nearest frame past
+//! the (j-1)-th whose baseline exceeds j T.
 
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
@@ -23,30 +27,56 @@ impl ScenePreset {
     }
 }
 
-/// The frames chosen as sources for one target: the nearest one behind and ahead whose
-/// baseline exceeds the threshold, where the window has one.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+/// The frames chosen as sources for one target, behind and ahead, each side nearest
+/// first, where the window has them.
+#[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
 pub struct Sources {
-    pub back: Option<usize>,
-    pub fwd: Option<usize>,
+    pub back: Vec<usize>,
+    pub fwd: Vec<usize>,
 }
 
 impl Sources {
     pub fn is_empty(&self) -> bool {
-        self.back.is_none() && self.fwd.is_none()
+        self.back.is_empty() && self.fwd.is_empty()
     }
 
-    /// The chosen frames, backward source first.
-    pub fn frames(self) -> impl Iterator<Item = usize> {
-        self.back.into_iter().chain(self.fwd)
+    pub fn len(&self) -> usize {
+        self.back.len() + self.fwd.len()
+    }
+
+    /// The chosen frames, backward sources first (nearest first on each side).
+    pub fn frames(&self) -> impl Iterator<Item = usize> + '_ {
+        self.back.iter().chain(&self.fwd).copied()
+    }
+
+    /// Drops the farthest extra sources (never the nearest one of a side) until at most
+    /// `max` remain, ahead first on a tie; returns whether that many fit.
+    pub fn limit(&mut self, max: usize) -> bool {
+        while self.len() > max && (self.back.len() > 1 || self.fwd.len() > 1) {
+            let side = if self.fwd.len() >= self.back.len() { &mut self.fwd } else { &mut self.back };
+            side.pop();
+        }
+        self.len() <= max
     }
 }
 
-/// Applies the rule to the camera centres of a window; `threshold_m` is strict (> T).
-pub fn select_sources(centres: &[Vector3<f64>], target: usize, threshold_m: f64) -> Sources {
+/// Applies the rule to the camera centres of a window, with up to `per_side` sources on
+/// each side; `threshold_m` is strict (> T).
+pub fn select_sources(centres: &[Vector3<f64>], target: usize, threshold_m: f64, per_side: usize) -> Sources {
     let origin = centres[target];
-    let far_enough = |&i: &usize| (centres[i] - origin).norm() > threshold_m;
-    Sources { back: (0..target).rev().find(far_enough), fwd: (target + 1..centres.len()).find(far_enough) }
+    let side = |order: &mut dyn Iterator<Item = usize>| {
+        let mut chosen = Vec::new();
+        for i in order {
+            if chosen.len() == per_side {
+                break;
+            }
+            if (centres[i] - origin).norm() > threshold_m * (chosen.len() + 1) as f64 {
+                chosen.push(i);
+            }
+        }
+        chosen
+    };
+    Sources { back: side(&mut (0..target).rev()), fwd: side(&mut (target + 1..centres.len())) }
 }
 
 #[cfg(test)]
@@ -60,11 +90,28 @@ mod tests {
     #[test]
     fn nearest_frame_beyond_the_threshold_each_way() {
         let c = line(&[0.0, 0.5, 0.9, 1.0, 1.7, 2.5]);
-        assert_eq!(select_sources(&c, 3, 0.8), Sources { back: Some(0), fwd: Some(5) });
-        assert_eq!(select_sources(&c, 0, 0.8), Sources { back: None, fwd: Some(2) });
-        assert!(select_sources(&c, 3, 10.0).is_empty());
+        assert_eq!(select_sources(&c, 3, 0.8, 1), Sources { back: vec![0], fwd: vec![5] });
+        assert_eq!(select_sources(&c, 0, 0.8, 1), Sources { back: vec![], fwd: vec![2] });
+        assert!(select_sources(&c, 3, 10.0, 1).is_empty());
         // Strictly greater: a baseline equal to T does not qualify.
-        assert_eq!(select_sources(&line(&[0.0, 1.0]), 0, 1.0), Sources::default());
-        assert_eq!(select_sources(&c, 3, 0.8).frames().collect::<Vec<_>>(), vec![0, 5]);
+        assert_eq!(select_sources(&line(&[0.0, 1.0]), 0, 1.0, 1), Sources::default());
+        assert_eq!(select_sources(&c, 3, 0.8, 1).frames().collect::<Vec<_>>(), vec![0, 5]);
+    }
+
+    #[test]
+    fn the_jth_source_of_a_side_is_beyond_j_thresholds() {
+        let c = line(&[0.0, 0.3, 0.7, 1.0, 1.3, 1.5, 2.1, 2.4, 3.2]);
+        // Ahead of 3: 5 is the first beyond 0.4, then 6 the first past it beyond 0.8, then
+        // 7 beyond 1.2; behind: 1 beyond 0.4, then 0 beyond 0.8.
+        assert_eq!(select_sources(&c, 3, 0.4, 2), Sources { back: vec![1, 0], fwd: vec![5, 6] });
+        assert_eq!(select_sources(&c, 3, 0.4, 3), Sources { back: vec![1, 0], fwd: vec![5, 6, 7] });
+        assert_eq!(select_sources(&c, 0, 0.4, 2), Sources { back: vec![], fwd: vec![2, 3] });
+        let mut s = select_sources(&c, 3, 0.4, 2);
+        assert!(s.limit(3));
+        assert_eq!(s, Sources { back: vec![1, 0], fwd: vec![5] });
+        assert!(s.limit(2));
+        assert_eq!(s, Sources { back: vec![1], fwd: vec![5] });
+        assert!(!s.limit(1));
+        assert_eq!(s.len(), 2);
     }
 }

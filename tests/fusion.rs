@@ -82,6 +82,38 @@ fn bad_external_proposals_are_clear_errors() {
     assert!(e.contains("2 flow proposals and 3 external ones exceed the 4 proposal slots"), "{e}");
 }
 
+#[test]
+fn two_sources_per_side_fill_four_slots_and_give_way_to_external_ones() {
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let (frames, depths) = flowdepth::eval::fusion_data::synthetic_sequence(&mut rng, ScenePreset::Indoor, 160, 120, 9);
+    let gt = depths[4].clone();
+    let opts = Options { sources_per_side: 2, ..options(FusionMode::None) };
+    let estimate_with = |external: Vec<ExternalProposal>, opts: &Options| {
+        let external = BTreeMap::from([(4, external)]);
+        let request = Request { frames: &frames, targets: Some(&[4]), options: opts, external: &external };
+        estimate(&request, &BuiltinFlow::new(Preset::Fast), &Fusions::new(None))
+    };
+    let r = estimate_with(vec![], &opts).unwrap().remove(0);
+    assert_eq!(r.sources.len(), 4);
+    let baseline = |i: usize| (frames[i].c2w.translation.vector - frames[4].c2w.translation.vector).norm();
+    for side in [r.sources.iter().filter(|s| s.index < 4).collect::<Vec<_>>(), r.sources.iter().filter(|s| s.index > 4).collect()] {
+        // Nearest first on each side; the second one is beyond 2 T.
+        assert_eq!(side.len(), 2);
+        assert!(baseline(side[0].index) > 0.12 && baseline(side[1].index) > 0.24 && side[1].baseline_m > side[0].baseline_m);
+    }
+    assert_eq!(r.slots.len(), 4);
+    let ext = ExternalProposal { depth: gt.clone(), confidence: None };
+    let r = estimate_with(vec![ext.clone()], &opts).unwrap().remove(0);
+    assert_eq!((r.sources.len(), r.slots.len()), (3, 4));
+    let r = estimate_with(vec![ext.clone(), ext.clone()], &opts).unwrap().remove(0);
+    assert_eq!((r.sources.len(), r.slots.len()), (2, 4));
+    // The nearest source of each side never gives way.
+    let e = estimate_with(vec![ext.clone(); 3], &opts).unwrap_err().to_string();
+    assert!(e.contains("2 flow proposals and 3 external ones exceed the 4 proposal slots"), "{e}");
+    let e = estimate_with(vec![], &Options { sources_per_side: 3, ..opts }).unwrap_err().to_string();
+    assert!(e.contains("options.sources_per_side: must be 1 or 2, got 3"), "{e}");
+}
+
 /// What the test models compute from slot 0's depth `depth` (`w` x `h`): ln d averaged
 /// over 2 x 2 blocks (edge blocks hold fewer pixels), resized back bilinearly.
 fn block_mean_log_upsampled(depth: &[f32], w: usize, h: usize) -> Vec<f32> {

@@ -4,11 +4,16 @@ mod common;
 
 use common::{CASES, GoldenCase};
 use flowdepth::camera::centre;
-use flowdepth::select::select_sources;
+use flowdepth::select::{Sources, select_sources};
 use serde_json::Value;
 
 fn index(v: &Value) -> Option<usize> {
     v.as_u64().map(|i| i as usize)
+}
+
+/// The one source per side of the paper's rule, (back, fwd).
+fn nearest(s: &Sources) -> (Option<usize>, Option<usize>) {
+    (s.back.first().copied(), s.fwd.first().copied())
 }
 
 #[test]
@@ -20,20 +25,21 @@ fn every_selection_example_is_exact() {
         let examples = case.camera["selection_examples"].as_array().unwrap();
         for ex in examples {
             let target = index(&ex["target_index"]).unwrap();
-            let s = select_sources(&centres, target, ex["threshold_m"].as_f64().unwrap());
-            assert_eq!((s.back, s.fwd), (index(&ex["back"]), index(&ex["fwd"])), "{name}: {ex}");
+            let s = nearest(&select_sources(&centres, target, ex["threshold_m"].as_f64().unwrap(), 1));
+            assert_eq!(s, (index(&ex["back"]), index(&ex["fwd"])), "{name}: {ex}");
             checked += 1;
         }
-        let s = select_sources(
+        let s = nearest(&select_sources(
             &centres,
             index(&case.camera["target_index"]).unwrap(),
             case.camera["selection_threshold_m"].as_f64().unwrap(),
-        );
+            1,
+        ));
         let expected = &case.camera["selection_result"];
-        assert_eq!((s.back, s.fwd), (index(&expected["back"]), index(&expected["fwd"])), "{name}");
+        assert_eq!(s, (index(&expected["back"]), index(&expected["fwd"])), "{name}");
         let used = match case.camera["source_used"].as_str().unwrap() {
-            "back" => s.back,
-            _ => s.fwd,
+            "back" => s.0,
+            _ => s.1,
         };
         assert_eq!(used, index(&case.camera["source_index"]), "{name}");
     }

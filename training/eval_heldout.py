@@ -125,7 +125,8 @@ def main():
         preds = {
             "best_proposal": best_depth,
             "network": None,
-            "network+external": fuse(rgb, slots + [(ext, np.where(ext > 0, C.DEFAULT_EXTERNAL_CONFIDENCE, 0).astype(np.float32))])[0],
+            # The external takes the last slot (a longest-baseline flow proposal gives way).
+            "network+external": fuse(rgb, slots[:C.SLOTS - 1] + [(ext, np.where(ext > 0, C.DEFAULT_EXTERNAL_CONFIDENCE, 0).astype(np.float32))])[0],
             "network_rgb_only": fuse(rgb, [])[0],
         }
         depth, conf = fuse(rgb, slots)

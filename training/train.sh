@@ -8,7 +8,7 @@
 # Needs: training/setup.sh (Debian python3-torch etc.; run here, idempotent) and
 # scripts/setup (.venv with onnxruntime, the ONNX Runtime library for flowdepth).
 # Environment: SEED (1), STEPS (30000), FUSION_DATA (out/fusion-data: generated data and
-# run folders, never in the repository), THREADS (2), and which flowdepth makes the data:
+# run folders, never in the repository), THREADS (2), SOURCES_PER_SIDE (1; for export_data.sh and bench fusion), and which flowdepth makes the data:
 # FLOWDEPTH_REV (default HEAD): that commit, extracted with `git archive` (read-only; the
 # working tree's uncommitted changes do not leak in) under $FUSION_DATA/src/<commit> and
 # built there (release, --locked, CARGO_TARGET_DIR default $FUSION_DATA/target); or
@@ -29,6 +29,8 @@ fi
 invocation="SEED=$seed STEPS=$steps"
 [ -n "${REUSE_DATA:-}" ] && invocation="REUSE_DATA=$REUSE_DATA $invocation"
 [ "$threads" != 2 ] && invocation="$invocation THREADS=$threads"
+per_side="${SOURCES_PER_SIDE:-1}"
+[ "$per_side" != 1 ] && invocation="$invocation SOURCES_PER_SIDE=$per_side"
 [ -n "${FUSION_DATA:-}" ] && invocation="$invocation FUSION_DATA=$FUSION_DATA"
 if [ -n "${FLOWDEPTH_BIN:-}" ]; then
     invocation="$invocation FLOWDEPTH_BIN=$FLOWDEPTH_BIN"
@@ -62,7 +64,7 @@ fi
 # them only oversubscribes the 2 cores).
 OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS="$threads" /usr/bin/python3 training/train_fusion.py \
     --data "$data/train" --out models --run "$run" --steps "$steps" --seed "$seed" --threads "$threads" \
-    --data-command "SEED=$seed training/export_data.sh train (flowdepth export-fusion-data, SYNTHETIC=${SYNTHETIC:-600}, DRAWS=${DRAWS:-2}, AT_MAX=${AT_MAX:-0})" \
+    --data-command "SEED=$seed training/export_data.sh train (flowdepth export-fusion-data, SYNTHETIC=${SYNTHETIC:-600}, DRAWS=${DRAWS:-2}, AT_MAX=${AT_MAX:-0}, SOURCES_PER_SIDE=${SOURCES_PER_SIDE:-1})" \
     --train-command "$invocation"
 .venv/bin/python training/check_onnx.py models/fusion.onnx --reference "$run/reference.npz" --latency --threads "$threads" --json "$run/check.json"
 .venv/bin/python training/probe_rust.py "$FLOWDEPTH_BIN" --model models/fusion.onnx | tee "$run/probe.json"
@@ -71,8 +73,8 @@ OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS="$threads" /usr/bin/python3 training/trai
 # the end-to-end latency, with this model, run by the same flowdepth binary.
 bench_args=()
 if [ -d "${FLOWDEPTH_DATA:-../shared/data}/seven_scenes/redkitchen" ]; then
-    { echo "\$ flowdepth --threads $threads bench fusion --step 4 --fusion onnx --fusion-model models/fusion.onnx"
-      "$FLOWDEPTH_BIN" --threads "$threads" bench fusion --step 4 --fusion onnx --fusion-model models/fusion.onnx; } >"$run/bench_fusion.txt"
+    { echo "\$ flowdepth --threads $threads bench fusion --step 4 --sources-per-side $per_side --fusion onnx --fusion-model models/fusion.onnx"
+      "$FLOWDEPTH_BIN" --threads "$threads" bench fusion --step 4 --sources-per-side "$per_side" --fusion onnx --fusion-model models/fusion.onnx; } >"$run/bench_fusion.txt"
     bench_args+=(--bench-fusion "$run/bench_fusion.txt")
 fi
 { echo "\$ flowdepth --threads $threads bench pipeline --fusion-model models/fusion.onnx   # load average $(cut -d' ' -f1-3 /proc/loadavg)"

@@ -202,10 +202,15 @@ def make_input(sample, rng, train=True, config=None):
         n_ext = 0
         if not drop_all and rng.random() < P_EXTERNAL:
             n_ext = 2 if rng.random() < P_SECOND_EXTERNAL else 1
-        fixed = rng.random() < P_FIXED_PLACEMENT
+        # Flow at slots 0-1 and externals at 2-3 with gaps: only where a sample has at most
+        # 2 flow proposals.
+        fixed = nflow <= 2 and rng.random() < P_FIXED_PLACEMENT
     else:
         keep, n_ext, fixed = config["keep"], config["externals"], False
         keep = [i for i in keep if i < nflow]
+    # As the pipeline fills the slots: the flow proposals (by increasing baseline) beyond
+    # what the external ones leave free give way, the longest baselines first.
+    keep = keep[:C.SLOTS - n_ext]
     gt = sample["gt"]
     h, w = gt.shape
     externals = []
@@ -336,8 +341,8 @@ def losses(net, rgb, prop, log_s, gt_log, mask):
 # ----------------------------------------------------------------------------- validation
 
 VAL_CONFIGS = {
-    "flow": {"keep": [0, 1], "externals": 0},
-    "flow+external": {"keep": [0, 1], "externals": 1},
+    "flow": {"keep": [0, 1, 2, 3], "externals": 0},
+    "flow+external": {"keep": [0, 1, 2, 3], "externals": 1},
     "rgb_only": {"keep": [], "externals": 0},
 }
 

@@ -108,6 +108,7 @@ pub fn options(o: Option<pb::Options>) -> Result<(Options, FlowChoice, OutputSpe
             pb::ScenePreset::Unspecified | pb::ScenePreset::Outdoor => ScenePreset::Outdoor,
             pb::ScenePreset::Indoor => ScenePreset::Indoor,
         },
+        sources_per_side: o.sources_per_side.map_or(Options::default().sources_per_side, |n| n as usize),
         sigma: o.sigma,
         refine: o.refine.unwrap_or(true),
         refine_options: RefineOptions {

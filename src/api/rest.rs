@@ -76,6 +76,9 @@ pub struct OptionsDoc {
     pub min_baseline_m: Option<f64>,
     /// `outdoor` (T = 0.8 m, default) or `indoor` (0.12 m).
     pub scene: Option<String>,
+    /// Sources per side: 1 (the paper, default) or 2 (the second beyond 2 T; it only takes
+    /// proposal slots that external proposals leave free).
+    pub sources_per_side: Option<usize>,
     /// Confidence scale in pixels at the target's width; default 20 * width / 1242.
     pub sigma: Option<f64>,
     /// Refine each relative pose (default true).

@@ -13,7 +13,6 @@ use super::service::Engine;
 use crate::camera::centre;
 use crate::error::{Error, Result};
 use crate::pipeline::{self, Frame, Options, Request, TargetResult};
-use crate::select::select_sources;
 
 /// Why a frame got no depth.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -129,7 +128,7 @@ impl TrackWindow {
         let target = frames.len() - 1;
         let centres: Vec<_> = frames.iter().map(|f| centre(&f.c2w)).collect();
         let threshold = self.options.threshold_m();
-        if select_sources(&centres, target, threshold).is_empty() {
+        if self.options.sources(&centres, target).is_empty() {
             let farthest = centres.iter().map(|c| (c - centres[target]).norm()).fold(0.0f64, f64::max);
             let held = frames.len();
             return Ok(self.skip(

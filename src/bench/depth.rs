@@ -108,8 +108,8 @@ pub fn refine_from_perturbed(
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut errors = Vec::new();
     for t in 0..frames.len() {
-        let sources = select_sources(&centres, t, threshold_m);
-        let Some(s) = sources.fwd.or(sources.back) else { continue };
+        let sources = select_sources(&centres, t, threshold_m, 1);
+        let Some(&s) = sources.fwd.first().or(sources.back.first()) else { continue };
         let (tf, sf) = (&frames[t], &frames[s]);
         let truth = relative_pose(&tf.c2w, &sf.c2w);
         let initial = perturbed_pose(&truth, rot_deg, dir_deg, 1.0, &mut rng);
@@ -143,7 +143,7 @@ pub fn median_relative_error(proposal: &Proposal, gt: &ScalarMap, max_depth_m: f
 /// target near the start of the range may take a source before it).
 pub fn video_pairs(sequence: &Sequence, targets: std::ops::Range<usize>, step: usize, threshold_m: f64) -> Vec<(usize, usize)> {
     let centres: Vec<_> = sequence.frames.iter().map(|f| centre(&f.c2w)).collect();
-    targets.step_by(step).flat_map(|t| select_sources(&centres, t, threshold_m).frames().map(move |s| (t, s))).collect()
+    targets.step_by(step).flat_map(|t| select_sources(&centres, t, threshold_m, 1).frames().map(move |s| (t, s)).collect::<Vec<_>>()).collect()
 }
 
 /// The frames `pairs` use, and the pairs renumbered into them.

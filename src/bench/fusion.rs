@@ -37,7 +37,7 @@ use crate::eval::metrics::{EvalSettings, Report, image_report, mean_report};
 use crate::flow::{FlowEstimator, FlowProvider, PosePrior};
 use crate::fusion::classical::ClassicalFusion;
 use crate::fusion::onnx::OnnxFusion;
-use crate::fusion::{BestProposal, Fusion, Fusions, FusionMode};
+use crate::fusion::{BestProposal, Fusion, Fusions, FusionMode, SLOTS};
 use crate::grid::{FlowField, Grid, ScalarMap};
 use crate::pipeline::{ExternalProposal, Frame, Options};
 use crate::proposal::Proposal;
@@ -102,6 +102,25 @@ pub fn simulated_external(gt: &ScalarMap, rng: &mut impl Rng) -> ScalarMap {
     out
 }
 
+/// Which frames the bench runs on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Split {
+    /// 7-Scenes redkitchen 200-299 and ICL-NUIM 150-210 (never trained on).
+    Heldout,
+    /// The validation targets of the training export (`training/splits.py`): 7-Scenes
+    /// 180-199 and ICL-NUIM 130-149, sources among 140-199 and 90-149 (training range).
+    Validation,
+}
+
+/// What the bench runs.
+pub struct Settings {
+    /// Every `step`-th frame of the split a target.
+    pub step: usize,
+    /// The pipeline's `sources_per_side`.
+    pub sources_per_side: usize,
+    pub split: Split,
+}
+
 /// The pose noise on every source: exactly 1 deg and 5 cm.
 const NOISE: PoseNoise = PoseNoise { rotation_deg: 1.0, translation_m: 0.05 };
 
@@ -129,9 +148,10 @@ fn masked(p: &Proposal, threshold: f32) -> ScalarMap {
     Grid { width: p.depth.width, height: p.depth.height, data: p.depth.data.iter().zip(&p.confidence.data).map(|(&d, &c)| if c >= threshold { d } else { 0.0 }).collect() }
 }
 
-fn evaluate(sequence: &Sequence, step: usize, flow: &dyn FlowEstimator, network: Option<&OnnxFusion>, seed: u64) -> Result<Scores> {
+/// Scores the targets `first..` (every `settings.step`-th) of a sequence.
+fn evaluate(sequence: &Sequence, first: usize, settings: &Settings, flow: &dyn FlowEstimator, network: Option<&OnnxFusion>, seed: u64) -> Result<Scores> {
     let frames = sequence.frames.iter().map(|f| f.load()).collect::<Result<Vec<_>>>()?;
-    let settings = EvalSettings::indoor();
+    let metrics = EvalSettings::indoor();
     let noise = NOISE;
     let flows = CachedFlows { estimator: flow, cache: Mutex::new(HashMap::new()) };
     let none = Fusions::new(None);
@@ -139,12 +159,19 @@ fn evaluate(sequence: &Sequence, step: usize, flow: &dyn FlowEstimator, network:
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut scores = Scores { rows: vec![Vec::new(); ROWS.len()], coverage: Vec::new(), dense: vec![true; ROWS.len()], deciles: vec![(0.0, 0); 10] };
     let mut all_conf: Vec<(f32, f32)> = Vec::new();
-    for t in (0..frames.len()).step_by(step) {
+    for t in (first..frames.len()).step_by(settings.step) {
         let noisy = perturb_frames(&frames, t, &noise, true, &mut rng);
         let Some(gt) = sequence.frames[t].ground_truth(frames[t].image.width, frames[t].image.height)? else { continue };
         let run = |refine: bool, rotation_prior_deg: Option<f64>| -> Result<Option<Vec<Proposal>>> {
             let refine_options = RefineOptions { rotation_prior_deg, ..RefineOptions::default() };
-            let options = Options { scene: sequence.scene, refine, refine_options, fusion: Some(FusionMode::None), ..Options::default() };
+            let options = Options {
+                scene: sequence.scene,
+                sources_per_side: settings.sources_per_side,
+                refine,
+                refine_options,
+                fusion: Some(FusionMode::None),
+                ..Options::default()
+            };
             Ok(estimate_one(&noisy, t, &options, &flows, &none)?.map(|r| r.slots))
         };
         let Some(slots) = run(true, Some(NOISE.rotation_deg))? else { continue };
@@ -158,11 +185,14 @@ fn evaluate(sequence: &Sequence, step: usize, flow: &dyn FlowEstimator, network:
             Some(net) => {
                 let with_refine = net.fuse(image, &slots)?;
                 for (p, (&d, &g)) in with_refine.confidence.data.iter().zip(with_refine.depth.data.iter().zip(&gt.data)) {
-                    if g > 0.0 && (g as f64) < settings.max_depth && d > 0.0 {
+                    if g > 0.0 && (g as f64) < metrics.max_depth && d > 0.0 {
                         all_conf.push((*p, (d - g).abs() / g));
                     }
                 }
+                // The external proposal takes the last slot; with more than one source per
+                // side, the longest-baseline flow proposal gives way to it.
                 let mut with_external = slots.clone();
+                with_external.truncate(SLOTS - 1);
                 with_external.push(ExternalProposal { depth: simulated_external(&gt, &mut rng), confidence: None }.to_slot());
                 let unrefined = run(false, None)?.unwrap_or_default();
                 let no_prior = run(true, None)?.unwrap_or_default();
@@ -179,7 +209,7 @@ fn evaluate(sequence: &Sequence, step: usize, flow: &dyn FlowEstimator, network:
             if i > 0 && pred.data.iter().any(|&d| !(d > 0.0)) {
                 scores.dense[i] = false;
             }
-            if let Some(r) = image_report(&pred, &gt, &settings)? {
+            if let Some(r) = image_report(&pred, &gt, &metrics)? {
                 scores.rows[i].push(r);
             }
         }
@@ -193,24 +223,34 @@ fn evaluate(sequence: &Sequence, step: usize, flow: &dyn FlowEstimator, network:
     Ok(scores)
 }
 
-/// Runs the ablation on both held-out sets and returns the printed report.
-pub fn run(data_root: &Path, flow: &dyn FlowEstimator, network: Option<&OnnxFusion>, step: usize) -> Result<String> {
+/// Runs the ablation on both sets of the split and returns the printed report.
+pub fn run(data_root: &Path, flow: &dyn FlowEstimator, network: Option<&OnnxFusion>, settings: &Settings) -> Result<String> {
     let mut out = String::new();
     let kitchen = data_root.join("seven_scenes/redkitchen");
     if !kitchen.is_dir() {
         return Ok(format!("fusion benchmark data not found under {}: skipped\n", data_root.display()));
     }
     let icl = data_root.join("icl_nuim_augmented/livingroom1_clean_micro");
-    let sets = [
-        ("7-Scenes redkitchen 200-299", seven_scenes::load(&kitchen, 200..300)?),
-        ("ICL-NUIM livingroom1 150-210", icl_nuim::load(&icl, &icl.join("trajectory_open3d_estimated.log"), 150..211)?),
-    ];
+    let icl_poses = icl.join("trajectory_open3d_estimated.log");
+    // (name, sequence, index of its first target)
+    let sets = match settings.split {
+        Split::Heldout => [
+            ("7-Scenes redkitchen 200-299".to_string(), seven_scenes::load(&kitchen, 200..300)?, 0),
+            ("ICL-NUIM livingroom1 150-210".to_string(), icl_nuim::load(&icl, &icl_poses, 150..211)?, 0),
+        ],
+        Split::Validation => [
+            ("7-Scenes redkitchen 180-199 (validation)".to_string(), seven_scenes::load(&kitchen, 140..200)?, 40),
+            ("ICL-NUIM livingroom1 130-149 (validation)".to_string(), icl_nuim::load(&icl, &icl_poses, 90..150)?, 40),
+        ],
+    };
+    let step = settings.step;
+    let per_side = if settings.sources_per_side == 1 { String::new() } else { format!("; {} sources per side", settings.sources_per_side) };
     if network.is_none() {
         let _ = writeln!(out, "(no fusion model loaded: network rows left out)\n");
     }
-    for (name, sequence) in &sets {
-        let s = evaluate(sequence, step, flow, network, 11)?;
-        let _ = writeln!(out, "## {name} (every {step}th frame a target; source poses perturbed by 1 deg / 5 cm; refinement with a 1 deg rotation prior unless said)\n");
+    for (name, sequence, first) in &sets {
+        let s = evaluate(sequence, *first, settings, flow, network, 11)?;
+        let _ = writeln!(out, "## {name} (every {step}th frame a target; source poses perturbed by 1 deg / 5 cm; refinement with a 1 deg rotation prior unless said{per_side})\n");
         let _ = writeln!(out, "| row | images | abs_rel | sq_rel | rmse | rmse_log | a1 | abs_rel (med.) | rmse (med.) | a1 (med.) | dense |");
         let _ = writeln!(out, "|---|---|---|---|---|---|---|---|---|---|---|");
         for (i, row) in ROWS.iter().enumerate() {

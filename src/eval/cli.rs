@@ -96,6 +96,10 @@ pub struct EvalArgs {
     /// degrees (the initial rotations' known accuracy; default: no prior).
     #[arg(long, env = "FLOWDEPTH_EVAL_ROTATION_PRIOR_DEG")]
     pub rotation_prior_deg: Option<f64>,
+    /// Sources per side: 1 (the paper) or 2 (the second beyond 2 T; widen --context to
+    /// reach it).
+    #[arg(long, env = "FLOWDEPTH_EVAL_SOURCES_PER_SIDE", default_value_t = 1)]
+    pub sources_per_side: usize,
     /// Ground truth at or beyond this is not evaluated, metres (default: KITTI 80, indoor 10).
     #[arg(long, env = "FLOWDEPTH_EVAL_MAX_DEPTH")]
     pub max_depth: Option<f64>,
@@ -142,8 +146,16 @@ impl EvalArgs {
             (Some(_), Some(_)) => return Err(Error::invalid("--frames", "give --frames or --split, not both")),
         };
         let refine_options = RefineOptions { rotation_prior_deg: self.rotation_prior_deg, ..RefineOptions::default() };
-        let options = Options { min_baseline_m: self.min_baseline, sigma: self.sigma, refine: !self.no_refine, refine_options, fusion, ..Options::default() };
-        options.refine_options.validate()?;
+        let options = Options {
+            min_baseline_m: self.min_baseline,
+            sources_per_side: self.sources_per_side,
+            sigma: self.sigma,
+            refine: !self.no_refine,
+            refine_options,
+            fusion,
+            ..Options::default()
+        };
+        options.validate()?;
         Ok(EvalConfig {
             format: self.format.ok_or_else(|| missing("--format"))?,
             root: self.root.clone().ok_or_else(|| missing("--root"))?,

@@ -31,7 +31,7 @@ use crate::grid::{Grid, ScalarMap};
 use crate::io::{image::encode_png_rgb, npy::encode_npy_map};
 use crate::pipeline::{Frame, Options, Request, TargetResult, estimate};
 use crate::refine::RefineOptions;
-use crate::select::{ScenePreset, select_sources};
+use crate::select::ScenePreset;
 use crate::synthetic::Scene;
 
 /// Random pose noise: each source camera's c2w is moved by a rotation of up to
@@ -126,6 +126,8 @@ pub struct ExportSettings<'a> {
     pub seed: u64,
     /// Pose refinement and its options; `None`: no refinement.
     pub refine: Option<RefineOptions>,
+    /// The pipeline's `sources_per_side`.
+    pub sources_per_side: usize,
 }
 
 impl ExportSettings<'_> {
@@ -139,6 +141,7 @@ impl ExportSettings<'_> {
     fn options(&self, scene: ScenePreset) -> Options {
         Options {
             scene,
+            sources_per_side: self.sources_per_side,
             refine: self.refine.is_some(),
             refine_options: self.refine.unwrap_or_default(),
             fusion: Some(FusionMode::None),
@@ -150,7 +153,7 @@ impl ExportSettings<'_> {
 /// Runs the pipeline for target `t` alone; `None` when the target has no source.
 pub(crate) fn estimate_one(frames: &[Frame], t: usize, options: &Options, flows: &dyn FlowProvider, fusions: &Fusions) -> Result<Option<TargetResult>> {
     let centres: Vec<_> = frames.iter().map(|f| centre(&f.c2w)).collect();
-    if select_sources(&centres, t, options.threshold_m()).is_empty() {
+    if options.sources(&centres, t).is_empty() {
         return Ok(None);
     }
     let external = Default::default();
@@ -290,7 +293,7 @@ mod tests {
     #[test]
     fn at_max_share_picks_targets_and_draws_nothing_when_zero() {
         let flows = crate::flow::builtin::BuiltinFlow::new(crate::flow::builtin::Preset::Fast);
-        let settings = |at_max_share| ExportSettings { flows: &flows, noise: PoseNoise::NONE, at_max_share, seed: 0, refine: None };
+        let settings = |at_max_share| ExportSettings { flows: &flows, noise: PoseNoise::NONE, at_max_share, seed: 0, refine: None, sources_per_side: 1 };
         let (mut a, b) = (ChaCha8Rng::seed_from_u64(3), ChaCha8Rng::seed_from_u64(3));
         assert!(!settings(0.0).draw_at_max(&mut a));
         assert_eq!(a, b, "share 0 must leave the random stream of older exports unchanged");

@@ -32,7 +32,6 @@ use crate::fusion::Fusions;
 use crate::grid::{RgbImage, ScalarMap};
 use crate::io::npy::write_npy_map;
 use crate::pipeline::{self, Frame, Options, Request, ms_since};
-use crate::select::select_sources;
 
 /// A dataset layout `flowdepth eval` reads (see [`datasets`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -452,7 +451,7 @@ impl Runner<'_> {
         let poses: Vec<Pose> =
             (lo..hi).map(|j| if j == i || !noisy { seq.frames[j].c2w } else { config.pose_noise.apply(&seq.frames[j].c2w, false, &mut rng) }).collect();
         let centres: Vec<_> = poses.iter().map(centre).collect();
-        let sources = select_sources(&centres, i - lo, config.options.threshold_m());
+        let sources = config.options.sources(&centres, i - lo);
         if sources.is_empty() {
             row.status = Status::NoSource;
             let farthest = centres.iter().map(|c| (c - centres[i - lo]).norm()).fold(0.0f64, f64::max);
@@ -460,7 +459,7 @@ impl Runner<'_> {
             return Ok(());
         }
         let clock = Instant::now();
-        let members: Vec<usize> = sources.back.into_iter().chain([i - lo]).chain(sources.fwd).collect();
+        let members: Vec<usize> = sources.back.iter().rev().copied().chain([i - lo]).chain(sources.fwd.iter().copied()).collect();
         let window: Vec<Frame> = members
             .iter()
             .map(|&k| {
@@ -468,7 +467,7 @@ impl Runner<'_> {
                 Ok(Frame { name: f.name.clone(), image: self.cache.get(self.dataset, target.sequence, lo + k)?, intrinsics: f.intrinsics, c2w: poses[k] })
             })
             .collect::<Result<_>>()?;
-        let target_in_window = usize::from(sources.back.is_some());
+        let target_in_window = sources.back.len();
         let (w, h) = (window[target_in_window].image.width, window[target_in_window].image.height);
         let gt = seq.frames[i].ground_truth(w, h)?;
         row.timing_ms.load = ms_since(clock);
