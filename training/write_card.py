@@ -155,7 +155,10 @@ def main():
         if key in samples:
             w(f"| {key} | {lic[key][0]} | {samples[key]['train']} | {samples[key]['validation']} | {lic[key][1]} |")
     w("")
+    per_side = exp.get("sources_per_side", 1)
     w("Every sample is made by flowdepth itself (`flowdepth export-fusion-data`): built-in flow (medium preset), "
+      + ("sources chosen with `sources_per_side` 2 (per side the nearest frame beyond T and the nearest past it beyond 2 T: "
+         "up to 4 flow slots), " if per_side == 2 else "")
       + (f"source poses perturbed by 1 deg / 5 cm: for a share {exp['pose_noise_at_max']:g} of the targets (drawn) every source by exactly that "
          "(the benches' protocol), for the others by magnitudes uniform up to it (seeded; " if exp.get("pose_noise_at_max") else
          "source poses perturbed by up to 1 deg / 5 cm (uniform, seeded; ")
@@ -189,7 +192,9 @@ def main():
       "back, and the mean of the two `log_depth` and of the two b is used; the network was trained with horizontal flips, "
       "so both runs are in its training distribution. It costs a second network run.")
     w("- Slots: flow proposals first (by increasing baseline), then external ones, packed (as `src/pipeline.rs` fills them); "
-      "the network was also trained with flow at slots 0-1 and external at 2-3 with gaps, so either convention works.")
+      "the network was also trained with flow at slots 0-1 and external at 2-3 with gaps (samples with at most 2 flow "
+      "proposals), so either convention works" + ("; with up to 4 flow proposals (`sources_per_side` 2), the longest-baseline "
+      "ones giving way to external ones as in the pipeline." if per_side == 2 else "."))
     if probe:
         w("- Checked against the Rust code: `training/probe_rust.py` runs a probe model and this model through "
           "`flowdepth estimate --fusion onnx` on a 161x121 window with 2 flow + 2 external slots and compares with the numpy "
