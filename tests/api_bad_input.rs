@@ -177,6 +177,7 @@ fn cases() -> Vec<Case> {
         }), 400, &["proposals[0].depth.encoding", "unknown variant `tiff`"]),
         json_case("unknown field", with(base(), |r| r["frames"][0]["colour"] = json!(1)), 400, &["frames[0]", "unknown field `colour`"]),
         json_case("negative sigma", with(base(), |r| r["options"]["sigma"] = json!(-1.0)), 400, &["options.sigma", "must be a finite number > 0"]),
+        json_case("three sources per side", with(base(), |r| r["options"]["sources_per_side"] = json!(3)), 400, &["options.sources_per_side", "must be 1 or 2, got 3"]),
         json_case("negative rotation prior", with(base(), |r| r["options"]["refine_options"] = json!({"rotation_prior_deg": -1.0})), 400, &[
             "options.refine_options.rotation_prior_deg",
             "must be a finite number > 0",
@@ -231,6 +232,7 @@ fn cases() -> Vec<Case> {
         grpc_case("gRPC: NaN in a pose", with_pb(base_pb(), |r| r.frames[0].pose.as_mut().unwrap().matrix[3] = f64::NAN), bad, &["frames[0].pose[0][3]", "NaN is not a finite number"]),
         grpc_case("gRPC: infinite focal length", with_pb(base_pb(), |r| r.frames[1].intrinsics.as_mut().unwrap().fx = f64::INFINITY), bad, &["frames[1].intrinsics.fx", "inf is not a finite number"]),
         grpc_case("gRPC: NaN sigma", with_pb(base_pb(), |r| r.options.as_mut().unwrap().sigma = Some(f64::NAN)), bad, &["options.sigma", "NaN"]),
+        grpc_case("gRPC: no sources per side", with_pb(base_pb(), |r| r.options.as_mut().unwrap().sources_per_side = Some(0)), bad, &["options.sources_per_side", "must be 1 or 2, got 0"]),
         grpc_case(
             "gRPC: NaN rotation prior",
             with_pb(base_pb(), |r| r.options.as_mut().unwrap().refine_options = Some(pb::RefineOptions { rotation_prior_deg: Some(f64::NAN), ..Default::default() })),
