@@ -125,7 +125,8 @@ def main():
         preds = {
             "best_proposal": best_depth,
             "network": None,
-            # The external takes the last slot (a longest-baseline flow proposal gives way).
+            # The external takes the last slot (a longest-baseline flow proposal gives way, as
+            # train_fusion.make_input does).
             "network+external": fuse(rgb, slots[:C.SLOTS - 1] + [(ext, np.where(ext > 0, C.DEFAULT_EXTERNAL_CONFIDENCE, 0).astype(np.float32))])[0],
             "network_rgb_only": fuse(rgb, [])[0],
         }

@@ -208,8 +208,9 @@ def make_input(sample, rng, train=True, config=None):
     else:
         keep, n_ext, fixed = config["keep"], config["externals"], False
         keep = [i for i in keep if i < nflow]
-    # As the pipeline fills the slots: the flow proposals (by increasing baseline) beyond
-    # what the external ones leave free give way, the longest baselines first.
+    # The flow proposals (by increasing baseline) beyond what the external ones leave free
+    # give way, the longest baselines first: close to the pipeline's rule (`Sources::limit`
+    # drops second sources only), which needs the sides the export's slots do not record.
     keep = keep[:C.SLOTS - n_ext]
     gt = sample["gt"]
     h, w = gt.shape

@@ -194,7 +194,8 @@ def main():
     w("- Slots: flow proposals first (by increasing baseline), then external ones, packed (as `src/pipeline.rs` fills them); "
       "the network was also trained with flow at slots 0-1 and external at 2-3 with gaps (samples with at most 2 flow "
       "proposals), so either convention works" + ("; with up to 4 flow proposals (`sources_per_side` 2), the longest-baseline "
-      "ones giving way to external ones as in the pipeline." if per_side == 2 else "."))
+      "ones giving way to external ones (the pipeline instead drops the second source of the side that has more; the export's "
+      "slots do not say which side a proposal came from)." if per_side == 2 else "."))
     if probe:
         w("- Checked against the Rust code: `training/probe_rust.py` runs a probe model and this model through "
           "`flowdepth estimate --fusion onnx` on a 161x121 window with 2 flow + 2 external slots and compares with the numpy "

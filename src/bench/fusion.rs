@@ -37,7 +37,7 @@ use crate::eval::metrics::{EvalSettings, Report, image_report, mean_report};
 use crate::flow::{FlowEstimator, FlowProvider, PosePrior};
 use crate::fusion::classical::ClassicalFusion;
 use crate::fusion::onnx::OnnxFusion;
-use crate::fusion::{BestProposal, Fusion, Fusions, FusionMode, SLOTS};
+use crate::fusion::{BestProposal, Fusion, Fusions, FusionMode};
 use crate::grid::{FlowField, Grid, ScalarMap};
 use crate::pipeline::{ExternalProposal, Frame, Options};
 use crate::proposal::Proposal;
@@ -162,7 +162,7 @@ fn evaluate(sequence: &Sequence, first: usize, settings: &Settings, flow: &dyn F
     for t in (first..frames.len()).step_by(settings.step) {
         let noisy = perturb_frames(&frames, t, &noise, true, &mut rng);
         let Some(gt) = sequence.frames[t].ground_truth(frames[t].image.width, frames[t].image.height)? else { continue };
-        let run = |refine: bool, rotation_prior_deg: Option<f64>| -> Result<Option<Vec<Proposal>>> {
+        let run = |refine: bool, rotation_prior_deg: Option<f64>, external: Vec<ExternalProposal>| -> Result<Option<Vec<Proposal>>> {
             let refine_options = RefineOptions { rotation_prior_deg, ..RefineOptions::default() };
             let options = Options {
                 scene: sequence.scene,
@@ -172,9 +172,9 @@ fn evaluate(sequence: &Sequence, first: usize, settings: &Settings, flow: &dyn F
                 fusion: Some(FusionMode::None),
                 ..Options::default()
             };
-            Ok(estimate_one(&noisy, t, &options, &flows, &none)?.map(|r| r.slots))
+            Ok(estimate_one(&noisy, t, &options, &flows, &none, external)?.map(|r| r.slots))
         };
-        let Some(slots) = run(true, Some(NOISE.rotation_deg))? else { continue };
+        let Some(slots) = run(true, Some(NOISE.rotation_deg), Vec::new())? else { continue };
         let image = &frames[t].image;
         let best = slots.iter().max_by_key(|p| p.confidence.data.iter().filter(|&&c| c >= 0.5).count()).cloned().unwrap_or_else(|| BestProposal.fuse(image, &[]).expect("empty fuse"));
         let best_depth = masked(&best, 0.5);
@@ -189,13 +189,11 @@ fn evaluate(sequence: &Sequence, first: usize, settings: &Settings, flow: &dyn F
                         all_conf.push((*p, (d - g).abs() / g));
                     }
                 }
-                // The external proposal takes the last slot; with more than one source per
-                // side, the longest-baseline flow proposal gives way to it.
-                let mut with_external = slots.clone();
-                with_external.truncate(SLOTS - 1);
-                with_external.push(ExternalProposal { depth: simulated_external(&gt, &mut rng), confidence: None }.to_slot());
-                let unrefined = run(false, None)?.unwrap_or_default();
-                let no_prior = run(true, None)?.unwrap_or_default();
+                // Through the pipeline, which decides which extra sources give way to it.
+                let external = ExternalProposal { depth: simulated_external(&gt, &mut rng), confidence: None };
+                let with_external = run(true, Some(NOISE.rotation_deg), vec![external])?.unwrap_or_default();
+                let unrefined = run(false, None, Vec::new())?.unwrap_or_default();
+                let no_prior = run(true, None, Vec::new())?.unwrap_or_default();
                 preds.push(Some(net.fuse(image, &unrefined)?.depth));
                 preds.push(Some(with_refine.depth));
                 preds.push(Some(net.fuse(image, &no_prior)?.depth));

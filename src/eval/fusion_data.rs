@@ -15,6 +15,7 @@
 //! <id>/meta.json             sources, baselines, pose noise, refinement
 //! ```
 
+use std::collections::BTreeMap;
 use std::path::Path;
 
 use nalgebra::{Rotation3, Translation3, Vector3};
@@ -29,7 +30,7 @@ use crate::flow::FlowProvider;
 use crate::fusion::{Fusions, FusionMode, SLOTS};
 use crate::grid::{Grid, ScalarMap};
 use crate::io::{image::encode_png_rgb, npy::encode_npy_map};
-use crate::pipeline::{Frame, Options, Request, TargetResult, estimate};
+use crate::pipeline::{ExternalProposal, Frame, Options, Request, TargetResult, estimate};
 use crate::refine::RefineOptions;
 use crate::select::ScenePreset;
 use crate::synthetic::Scene;
@@ -150,13 +151,21 @@ impl ExportSettings<'_> {
     }
 }
 
-/// Runs the pipeline for target `t` alone; `None` when the target has no source.
-pub(crate) fn estimate_one(frames: &[Frame], t: usize, options: &Options, flows: &dyn FlowProvider, fusions: &Fusions) -> Result<Option<TargetResult>> {
+/// Runs the pipeline for target `t` alone, with the target's `external` proposals; `None`
+/// when the target has no source.
+pub(crate) fn estimate_one(
+    frames: &[Frame],
+    t: usize,
+    options: &Options,
+    flows: &dyn FlowProvider,
+    fusions: &Fusions,
+    external: Vec<ExternalProposal>,
+) -> Result<Option<TargetResult>> {
     let centres: Vec<_> = frames.iter().map(|f| centre(&f.c2w)).collect();
     if options.sources(&centres, t).is_empty() {
         return Ok(None);
     }
-    let external = Default::default();
+    let external = BTreeMap::from([(t, external)]);
     let request = Request { frames, targets: Some(&[t]), options, external: &external };
     Ok(Some(estimate(&request, flows, fusions)?.remove(0)))
 }
@@ -173,7 +182,7 @@ fn export_sequence(out: &Path, id: &str, label: &str, sequence: &Sequence, targe
         let noisy = perturb_frames(&frames, t, &settings.noise, at_max, &mut rng);
         let frame = &frames[t];
         let Some(gt) = sequence.frames[t].ground_truth(frame.image.width, frame.image.height)? else { continue };
-        let Some(result) = estimate_one(&noisy, t, &options, settings.flows, &fusions)? else { continue };
+        let Some(result) = estimate_one(&noisy, t, &options, settings.flows, &fusions, Vec::new())? else { continue };
         let id = format!("{id}_{}", frame.name);
         let meta = serde_json::json!({
             "source": label, "frame": frame.name, "pose_noise": settings.noise, "pose_noise_at_max": at_max, "refine_options": settings.refine,
@@ -240,7 +249,7 @@ fn export_synthetic(out: &Path, id: &str, count: usize, settings: &ExportSetting
         let at_max = settings.draw_at_max(&mut rng);
         let noisy = perturb_frames(&frames, t, &settings.noise, at_max, &mut rng);
         let options = settings.options(setting);
-        let Some(result) = estimate_one(&noisy, t, &options, settings.flows, &fusions)? else { continue };
+        let Some(result) = estimate_one(&noisy, t, &options, settings.flows, &fusions, Vec::new())? else { continue };
         let id = format!("{id}_{n:05}");
         let meta = serde_json::json!({"source": "synthetic", "setting": setting, "pose_noise": settings.noise, "pose_noise_at_max": at_max, "refine_options": settings.refine, "sources": result.sources.len()});
         write_sample(out, &id, &frames[t], &depths[t], &result, &meta)?;
