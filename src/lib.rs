@@ -20,6 +20,7 @@ pub mod outputs;
 pub mod pipeline;
 pub mod proposal;
 pub mod refine;
+pub mod scale;
 pub mod select;
 pub mod simd;
 pub mod synthetic;

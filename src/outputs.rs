@@ -79,6 +79,9 @@ pub struct RefinementSummary {
     /// How far the refinement moved the pose.
     pub rotation_change_deg: f64,
     pub translation_direction_change_deg: f64,
+    /// |t| used / |t| initial: the factor that brought the target's proposals to one
+    /// scale (`refine_options.align_scales`), 1 when not aligned.
+    pub translation_scale: f64,
 }
 
 /// The JSON summary of a window's results.
@@ -128,6 +131,7 @@ pub fn target_summary(r: &TargetResult, name_of: impl Fn(usize) -> String, outpu
                     sampled_pixels: f.sampled_pixels,
                     rotation_change_deg: crate::camera::rotation_error_deg(&s.t_ts_initial, &s.t_ts),
                     translation_direction_change_deg: crate::camera::translation_direction_error_deg(&s.t_ts_initial, &s.t_ts),
+                    translation_scale: s.t_ts.translation.vector.norm() / s.t_ts_initial.translation.vector.norm(),
                 }),
                 valid_fraction: s.valid_fraction,
             })

@@ -3,7 +3,8 @@
 //!
 //! For each target: pick sources by baseline ([`crate::select`]), get the flow
 //! target -> source ([`FlowProvider`]), refine each relative pose ([`crate::refine`]),
-//! compute the flow-to-depth proposals ([`crate::proposal`]) and fuse them
+//! compute the flow-to-depth proposals ([`crate::proposal`]), bring them to one scale
+//! ([`crate::scale`]) and fuse them
 //! ([`crate::fusion`]).
 
 use std::collections::BTreeMap;
@@ -20,6 +21,7 @@ use crate::fusion::Fusion;
 use crate::grid::{FlowField, Grid, RgbImage, ScalarMap};
 use crate::proposal::{Proposal, TwoView, default_sigma, flow_to_depth};
 use crate::refine::{RefineOptions, Refinement, refine_pose};
+use crate::scale::align_scales;
 use crate::select::{ScenePreset, Sources, select_sources};
 
 /// One frame of a window: its image, intrinsics and camera-to-world pose.
@@ -317,9 +319,17 @@ fn estimate_target(
         flow_slots.push(proposal);
     }
     // Flow proposals by increasing baseline, then the external ones.
-    let mut by_baseline: Vec<(f64, Proposal)> = results.iter().map(|r| r.baseline_m).zip(flow_slots).collect();
-    by_baseline.sort_by(|a, b| a.0.total_cmp(&b.0));
-    let mut slots: Vec<Proposal> = by_baseline.into_iter().map(|(_, p)| p).collect();
+    let mut by_baseline: Vec<(usize, Proposal)> = flow_slots.into_iter().enumerate().collect();
+    by_baseline.sort_by(|a, b| results[a.0].baseline_m.total_cmp(&results[b.0].baseline_m));
+    let (order, mut slots): (Vec<usize>, Vec<Proposal>) = by_baseline.into_iter().unzip();
+    if options.refine && options.refine_options.align_scales {
+        let clock = Instant::now();
+        let baselines: Vec<f64> = order.iter().map(|&i| results[i].t_ts.translation.vector.norm()).collect();
+        for (&i, factor) in order.iter().zip(align_scales(&mut slots, &baselines)) {
+            results[i].t_ts.translation.vector *= factor;
+        }
+        timings.refine_ms += ms_since(clock);
+    }
     slots.extend(external.iter().map(ExternalProposal::to_slot));
     let clock = Instant::now();
     let Proposal { depth, confidence } = fusion.fuse(&tf.image, &slots)?;

@@ -43,11 +43,14 @@ pub struct RefineOptions {
     /// Standard deviation in degrees of the initial rotation's error, for a Gaussian prior
     /// on the rotation change; `None`: no prior (the paper's objective alone).
     pub rotation_prior_deg: Option<f64>,
+    /// After refining each pose, bring the translations of a target's sources, and so its
+    /// flow proposals, to one scale by where the proposals agree ([`crate::scale`]).
+    pub align_scales: bool,
 }
 
 impl Default for RefineOptions {
     fn default() -> Self {
-        RefineOptions { max_pixels: 16_384, max_rounds: 6, max_iterations: 60, rotation_prior_deg: None }
+        RefineOptions { max_pixels: 16_384, max_rounds: 6, max_iterations: 60, rotation_prior_deg: None, align_scales: true }
     }
 }
 

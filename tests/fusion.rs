@@ -13,6 +13,7 @@ use flowdepth::fusion::{Fusion, FusionMode, Fusions};
 use flowdepth::grid::{Grid, ScalarMap};
 use flowdepth::pipeline::{ExternalProposal, Frame, Options, Request, estimate};
 use flowdepth::proposal::Proposal;
+use flowdepth::refine::RefineOptions;
 use flowdepth::select::ScenePreset;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -112,6 +113,54 @@ fn two_sources_per_side_fill_four_slots_and_give_way_to_external_ones() {
     assert!(e.contains("2 flow proposals and 3 external ones exceed the 4 proposal slots"), "{e}");
     let e = estimate_with(vec![], &Options { sources_per_side: 3, ..opts }).unwrap_err().to_string();
     assert!(e.contains("options.sources_per_side: must be 1 or 2, got 3"), "{e}");
+}
+
+/// The median of ln(d / gt) over the pixels where a slot is confident.
+fn median_log_error(slot: &Proposal, gt: &ScalarMap) -> f64 {
+    let mut v: Vec<f64> = slot.depth.data.iter().zip(&slot.confidence.data).zip(&gt.data)
+        .filter(|((d, c), g)| **d > 0.0 && **c >= 0.5 && **g > 0.0)
+        .map(|((d, _), g)| f64::from(d / g).ln())
+        .collect();
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+#[test]
+fn a_target_s_proposals_are_brought_to_one_scale() {
+    let (mut frames, gt) = room(5);
+    // The window puts the forward source 30% too far from the target: its proposal is 30%
+    // deeper than the backward one.
+    let (c2, c4) = (frames[2].c2w.translation.vector, frames[4].c2w.translation.vector);
+    frames[4].c2w.translation.vector = c2 + 1.3 * (c4 - c2);
+    let estimate_with = |align_scales: bool| {
+        let opts = Options { refine_options: RefineOptions { align_scales, ..RefineOptions::default() }, ..options(FusionMode::None) };
+        let request = Request { frames: &frames, targets: Some(&[2]), options: &opts, external: &BTreeMap::new() };
+        estimate(&request, &BuiltinFlow::new(Preset::Fast), &Fusions::new(None)).unwrap().remove(0)
+    };
+    let slot_of = |r: &flowdepth::pipeline::TargetResult, source: usize| {
+        let rank = r.sources.iter().filter(|s| s.baseline_m < r.sources.iter().find(|s| s.index == source).unwrap().baseline_m).count();
+        median_log_error(&r.slots[rank], &gt)
+    };
+    let own = estimate_with(false);
+    let (back, fwd) = (slot_of(&own, 0), slot_of(&own, 4));
+    assert!((fwd - back - 1.3f64.ln()).abs() < 0.04, "own scales: back {back:.3}, fwd {fwd:.3}");
+    let one = estimate_with(true);
+    let (back1, fwd1) = (slot_of(&one, 0), slot_of(&one, 4));
+    assert!((back1 - fwd1).abs() < 0.02, "one scale: back {back1:.3}, fwd {fwd1:.3}");
+    // Between the two, weighted by squared baseline (the forward one is the longer).
+    let b = |r: &flowdepth::pipeline::TargetResult, i: usize| r.sources.iter().find(|s| s.index == i).unwrap().baseline_m;
+    let (wb, wf) = (b(&one, 0).powi(2), b(&one, 4).powi(2));
+    let want = (wb * back + wf * fwd) / (wb + wf);
+    assert!((back1 - want).abs() < 0.02, "common scale {back1:.3}, expected {want:.3}");
+    // The translations used carry the same factors: their ratio is now the true one.
+    let used = |r: &flowdepth::pipeline::TargetResult, i: usize| r.sources.iter().find(|s| s.index == i).unwrap().t_ts.translation.vector.norm();
+    let true_ratio = (c4 - c2).norm() / (frames[0].c2w.translation.vector - c2).norm();
+    assert!((used(&one, 4) / used(&one, 0) / true_ratio - 1.0).abs() < 0.03, "|t| ratio {} vs true {true_ratio}", used(&one, 4) / used(&one, 0));
+    // Without refinement nothing is aligned.
+    let opts = Options { refine: false, ..options(FusionMode::None) };
+    let request = Request { frames: &frames, targets: Some(&[2]), options: &opts, external: &BTreeMap::new() };
+    let r = estimate(&request, &BuiltinFlow::new(Preset::Fast), &Fusions::new(None)).unwrap().remove(0);
+    assert!(r.sources.iter().all(|s| s.t_ts == s.t_ts_initial));
 }
 
 /// What the test models compute from slot 0's depth `depth` (`w` x `h`): ln d averaged

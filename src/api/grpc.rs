@@ -116,6 +116,7 @@ pub fn options(o: Option<pb::Options>) -> Result<(Options, FlowChoice, OutputSpe
             max_rounds: nonzero(r.max_rounds, defaults.max_rounds),
             max_iterations: if r.max_iterations == 0 { defaults.max_iterations } else { r.max_iterations as u64 },
             rotation_prior_deg: r.rotation_prior_deg,
+            align_scales: r.align_scales.unwrap_or(defaults.align_scales),
         },
         fusion: match enum_value::<pb::FusionMode>("options.fusion", o.fusion)? {
             pb::FusionMode::Unspecified => None,
@@ -232,6 +233,7 @@ pub fn target_result(r: &TargetResult, e: EncodedTarget, names: &[&str]) -> pb::
                     sampled_pixels: f.sampled_pixels as u32,
                     rotation_change_deg: f.rotation_change_deg,
                     translation_direction_change_deg: f.translation_direction_change_deg,
+                    translation_scale: f.translation_scale,
                 }),
                 valid_fraction: s.valid_fraction,
             })

@@ -83,7 +83,7 @@ pub struct OptionsDoc {
     pub sigma: Option<f64>,
     /// Refine each relative pose (default true).
     pub refine: Option<bool>,
-    /// `{"max_pixels": 16384, "max_rounds": 6, "max_iterations": 60, "rotation_prior_deg": null}`.
+    /// `{"max_pixels": 16384, "max_rounds": 6, "max_iterations": 60, "rotation_prior_deg": null, "align_scales": true}`.
     #[schema(value_type = Object)]
     pub refine_options: Option<serde_json::Value>,
     /// `none`, `classical` or `onnx`; default: the network where loaded, else classical.

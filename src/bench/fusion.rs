@@ -10,6 +10,8 @@
 //! - network without pose refinement;
 //! - network with refinement;
 //! - network with refinement by the paper's objective alone (no rotation prior);
+//! - network with refinement, each proposal at its own scale (`align_scales` off,
+//!   [`crate::scale`]);
 //! - network with refinement + an external proposal: a **simulated** external depth (the
 //!   ground truth scaled by a random 0.85-1.15, box-blurred, with 5% multiplicative noise
 //!   and 20% of it cut out in rectangles; no confidence map, so the default 0.5);
@@ -125,12 +127,13 @@ pub struct Settings {
 const NOISE: PoseNoise = PoseNoise { rotation_deg: 1.0, translation_m: 0.05 };
 
 /// Rows of the ablation, in order.
-const ROWS: [&str; 7] = [
+const ROWS: [&str; 8] = [
     "best single proposal (conf >= 0.5 px only)",
     "classical fusion",
     "network, no pose refinement",
     "network + refinement",
     "network + refinement, no rotation prior",
+    "network + refinement, proposals not brought to one scale",
     "network + refinement + external (simulated)",
     "network, RGB only",
 ];
@@ -162,8 +165,8 @@ fn evaluate(sequence: &Sequence, first: usize, settings: &Settings, flow: &dyn F
     for t in (first..frames.len()).step_by(settings.step) {
         let noisy = perturb_frames(&frames, t, &noise, true, &mut rng);
         let Some(gt) = sequence.frames[t].ground_truth(frames[t].image.width, frames[t].image.height)? else { continue };
-        let run = |refine: bool, rotation_prior_deg: Option<f64>, external: Vec<ExternalProposal>| -> Result<Option<Vec<Proposal>>> {
-            let refine_options = RefineOptions { rotation_prior_deg, ..RefineOptions::default() };
+        let run = |refine: bool, rotation_prior_deg: Option<f64>, align_scales: bool, external: Vec<ExternalProposal>| -> Result<Option<Vec<Proposal>>> {
+            let refine_options = RefineOptions { rotation_prior_deg, align_scales, ..RefineOptions::default() };
             let options = Options {
                 scene: sequence.scene,
                 sources_per_side: settings.sources_per_side,
@@ -174,7 +177,7 @@ fn evaluate(sequence: &Sequence, first: usize, settings: &Settings, flow: &dyn F
             };
             Ok(estimate_one(&noisy, t, &options, &flows, &none, external)?.map(|r| r.slots))
         };
-        let Some(slots) = run(true, Some(NOISE.rotation_deg), Vec::new())? else { continue };
+        let Some(slots) = run(true, Some(NOISE.rotation_deg), true, Vec::new())? else { continue };
         let image = &frames[t].image;
         let best = slots.iter().max_by_key(|p| p.confidence.data.iter().filter(|&&c| c >= 0.5).count()).cloned().unwrap_or_else(|| BestProposal.fuse(image, &[]).expect("empty fuse"));
         let best_depth = masked(&best, 0.5);
@@ -191,16 +194,18 @@ fn evaluate(sequence: &Sequence, first: usize, settings: &Settings, flow: &dyn F
                 }
                 // Through the pipeline, which decides which extra sources give way to it.
                 let external = ExternalProposal { depth: simulated_external(&gt, &mut rng), confidence: None };
-                let with_external = run(true, Some(NOISE.rotation_deg), vec![external])?.unwrap_or_default();
-                let unrefined = run(false, None, Vec::new())?.unwrap_or_default();
-                let no_prior = run(true, None, Vec::new())?.unwrap_or_default();
+                let with_external = run(true, Some(NOISE.rotation_deg), true, vec![external])?.unwrap_or_default();
+                let unrefined = run(false, None, true, Vec::new())?.unwrap_or_default();
+                let no_prior = run(true, None, true, Vec::new())?.unwrap_or_default();
+                let own_scales = run(true, Some(NOISE.rotation_deg), false, Vec::new())?.unwrap_or_default();
                 preds.push(Some(net.fuse(image, &unrefined)?.depth));
                 preds.push(Some(with_refine.depth));
                 preds.push(Some(net.fuse(image, &no_prior)?.depth));
+                preds.push(Some(net.fuse(image, &own_scales)?.depth));
                 preds.push(Some(net.fuse(image, &with_external)?.depth));
                 preds.push(Some(net.fuse(image, &[])?.depth));
             }
-            None => preds.extend([None, None, None, None, None]),
+            None => preds.extend([None, None, None, None, None, None]),
         }
         for (i, pred) in preds.into_iter().enumerate() {
             let Some(pred) = pred else { continue };

@@ -248,6 +248,7 @@ fn requests(args: &LoadArgs) -> Result<(Vec<u8>, pb::EstimateRequest, String)> {
                 max_rounds: r.max_rounds as u32,
                 max_iterations: r.max_iterations as u32,
                 rotation_prior_deg: r.rotation_prior_deg,
+                align_scales: Some(r.align_scales),
             }),
             fusion: pb::FusionMode::Classical as i32,
             flow_preset: pb::FlowPreset::Fast as i32,

@@ -1,0 +1,127 @@
+//! One scale for all flow proposals of a target, after pose refinement.
+//!
+//! The refinement's objective (paper eq. 4) cannot see |t| (scaling t scales d* and
+//! leaves the reprojection error unchanged, see [`crate::refine`]), so every proposal
+//! keeps the scale of its window pose's translation, and noise on the camera positions
+//! gives each proposal of a target its own scale error (5 cm on a 12 cm baseline: up to
+//! 40%). The proposals of one target see the same surfaces, so where two are confident,
+//! ln d_i - ln d_0 is the log ratio of their translation errors. [`align_scales`]
+//! measures it against the nearest-baseline proposal (median over the pixels where both
+//! have confidence >= [`CONFIDENT`]) and moves every proposal that overlaps it to one
+//! common scale: the mean of their log scales weighted by squared baseline (the inverse
+//! variance of a scale error from independent position noise of each camera). The
+//! window's poses still set that common scale; only the proposals' disagreement goes.
+//! Depth and translation scale together, so confidences stay as they are.
+
+use crate::proposal::Proposal;
+
+/// Confidence above which a proposal pixel counts for the scale ratio.
+pub const CONFIDENT: f32 = 0.5;
+
+/// Fewest pixels, as a fraction of the image, that two proposals must share confidently
+/// for their ratio to be measured; a proposal with less overlap keeps its scale.
+pub const MIN_OVERLAP_FRACTION: f64 = 0.01;
+
+/// Rescales the depths of `proposals` (flow proposals of one target, by increasing
+/// baseline; `baselines` their |t| in metres) to a common scale, as the module says.
+/// Returns each proposal's factor (1 for those left as they were); the caller scales the
+/// translation of each relative pose by the same factor.
+pub fn align_scales(proposals: &mut [Proposal], baselines: &[f64]) -> Vec<f64> {
+    assert_eq!(proposals.len(), baselines.len(), "one baseline per proposal");
+    let mut factors = vec![1.0; proposals.len()];
+    let Some((reference, others)) = proposals.split_first() else {
+        return factors;
+    };
+    let pixels = reference.depth.data.len();
+    let min_overlap = ((pixels as f64 * MIN_OVERLAP_FRACTION).ceil() as usize).max(1);
+    // ln(d_i / d_0) of every proposal that overlaps the reference (0 for the reference).
+    let ratios: Vec<Option<f64>> = std::iter::once(Some(0.0))
+        .chain(others.iter().map(|p| median_log_ratio(p, reference, min_overlap)))
+        .collect();
+    let (sum_w, sum_wr) = ratios
+        .iter()
+        .zip(baselines)
+        .filter_map(|(r, b)| r.map(|r| (b * b, b * b * r)))
+        .fold((0.0, 0.0), |(w, wr), (wi, wri)| (w + wi, wr + wri));
+    if ratios.iter().filter(|r| r.is_some()).count() < 2 || sum_w <= 0.0 {
+        return factors;
+    }
+    let common = sum_wr / sum_w;
+    for ((proposal, ratio), factor) in proposals.iter_mut().zip(&ratios).zip(&mut factors) {
+        if let Some(r) = ratio {
+            *factor = (common - r).exp();
+            let f = *factor as f32;
+            proposal.depth.data.iter_mut().filter(|d| **d > 0.0).for_each(|d| *d *= f);
+        }
+    }
+    factors
+}
+
+/// The median of ln(d_a / d_b) over the pixels where both have depth and confidence >=
+/// [`CONFIDENT`], or `None` with fewer than `min_overlap` such pixels.
+fn median_log_ratio(a: &Proposal, b: &Proposal, min_overlap: usize) -> Option<f64> {
+    let confident = |p: &Proposal, i: usize| p.depth.data[i] > 0.0 && p.confidence.data[i] >= CONFIDENT;
+    let mut logs: Vec<f32> = (0..a.depth.data.len())
+        .filter(|&i| confident(a, i) && confident(b, i))
+        .map(|i| (a.depth.data[i] / b.depth.data[i]).ln())
+        .collect();
+    if logs.len() < min_overlap {
+        return None;
+    }
+    let mid = logs.len() / 2;
+    let (_, median, _) = logs.select_nth_unstable_by(mid, f32::total_cmp);
+    Some(f64::from(*median))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::grid::Grid;
+
+    fn proposal(depth: Vec<f32>, confidence: Vec<f32>) -> Proposal {
+        let n = depth.len();
+        Proposal { depth: Grid { width: n, height: 1, data: depth }, confidence: Grid { width: n, height: 1, data: confidence } }
+    }
+
+    #[test]
+    fn two_proposals_meet_at_the_squared_baseline_weighted_scale() {
+        let truth: Vec<f32> = (0..200).map(|i| 1.0 + i as f32 / 100.0).collect();
+        // Scale errors 0.8 and 1.5; the second is unconfident on a quarter of the pixels
+        // and wrong there, which the median must ignore.
+        let a = proposal(truth.iter().map(|d| 0.8 * d).collect(), vec![0.9; 200]);
+        let b = proposal(
+            truth.iter().enumerate().map(|(i, d)| if i < 50 { 9.0 } else { 1.5 * d }).collect(),
+            (0..200).map(|i| if i < 50 { 0.1 } else { 0.8 }).collect(),
+        );
+        let mut ps = vec![a, b];
+        let factors = align_scales(&mut ps, &[0.1, 0.2]);
+        // Common ln scale: (0.01 ln 0.8 + 0.04 ln 1.5) / 0.05.
+        let common = ((0.01 * 0.8f64.ln() + 0.04 * 1.5f64.ln()) / 0.05).exp();
+        assert!((factors[0] - common / 0.8).abs() < 1e-5, "{factors:?}");
+        assert!((factors[1] - common / 1.5).abs() < 1e-5, "{factors:?}");
+        for i in 50..200 {
+            let want = common as f32 * truth[i];
+            assert!((ps[0].depth.data[i] - want).abs() < 1e-4 * want);
+            assert!((ps[1].depth.data[i] - want).abs() < 1e-4 * want);
+        }
+        // Confidences are untouched.
+        assert_eq!(ps[1].confidence.data[0], 0.1);
+    }
+
+    #[test]
+    fn without_overlap_or_with_one_proposal_nothing_changes() {
+        let a = proposal(vec![1.0; 100], vec![0.9; 100]);
+        let b = proposal(vec![2.0; 100], (0..100).map(|i| if i == 0 { 0.9 } else { 0.0 }).collect());
+        let mut ps = vec![a.clone(), b.clone()];
+        // 1 shared confident pixel of 100 reaches MIN_OVERLAP_FRACTION: measured.
+        assert_ne!(align_scales(&mut ps, &[1.0, 1.0]), vec![1.0, 1.0]);
+        let b_none = proposal(vec![2.0; 100], vec![0.0; 100]);
+        let mut ps = vec![a.clone(), b_none.clone()];
+        assert_eq!(align_scales(&mut ps, &[1.0, 1.0]), vec![1.0, 1.0]);
+        assert_eq!(ps, vec![a.clone(), b_none]);
+        let mut one = vec![a.clone()];
+        assert_eq!(align_scales(&mut one, &[1.0]), vec![1.0]);
+        assert_eq!(one, vec![a]);
+        assert!(align_scales(&mut [], &[]).is_empty());
+    }
+}
