@@ -88,6 +88,9 @@ enum Command {
         /// degrees (default: no prior).
         #[arg(long)]
         rotation_prior_deg: Option<f64>,
+        /// Keep each flow proposal at its own scale (refine_options.align_scales false).
+        #[arg(long)]
+        no_align_scales: bool,
         /// Sources per side (the pipeline option `sources_per_side`).
         #[arg(long, default_value_t = 1)]
         sources_per_side: usize,
@@ -196,8 +199,8 @@ fn main() -> ExitCode {
         Command::Flow { a, b, out, viz, flow: args } => {
             args.estimator(threads).and_then(|e| flow(&a, &b, &out, viz.as_deref(), &e))
         }
-        Command::ExportFusionData { out, sources, pose_noise, pose_noise_at_max, rotation_prior_deg, sources_per_side, seed, flow } => {
-            let refine = RefineOptions { rotation_prior_deg, ..RefineOptions::default() };
+        Command::ExportFusionData { out, sources, pose_noise, pose_noise_at_max, rotation_prior_deg, no_align_scales, sources_per_side, seed, flow } => {
+            let refine = RefineOptions { rotation_prior_deg, align_scales: !no_align_scales, ..RefineOptions::default() };
             refine.validate().and_then(|()| flow.estimator(threads)).and_then(|e| export_fusion_data(&out, &sources, pose_noise, pose_noise_at_max, refine, sources_per_side, seed, &e))
         }
         Command::Serve(args) => flowdepth::api::serve(args, threads),

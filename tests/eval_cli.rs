@@ -321,6 +321,19 @@ fn the_report_renders_its_pictures_in_headless_chromium() {
 }
 
 #[test]
+fn no_align_scales_reaches_the_pipeline_options() {
+    let m = json(&icl_run().out.join("metrics.json"));
+    assert_eq!(m["config"]["options"]["refine_options"]["align_scales"], true);
+    let out = scratch("icl_own_scales");
+    let root = icl_root();
+    let args = ["eval", "--format", "icl_nuim", "--frames", "10..11", "--flow-preset", "fast", "--fusion", "classical", "--no-align-scales"];
+    run_ok(&args, &["--root", root.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let m = json(&out.join("metrics.json"));
+    assert_eq!(m["config"]["options"]["refine_options"]["align_scales"], false);
+    assert_eq!(m["frames"]["ok"], 1);
+}
+
+#[test]
 fn bad_input_is_a_clear_error() {
     let out = scratch("bad");
     let e = flowdepth().args(["eval", "--format", "kitti_odometry", "--root"]).arg(common::data_dir().join("kitti_odometry/KITTI_sequence_1")).arg("--out").arg(&out).output().unwrap();

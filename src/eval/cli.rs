@@ -96,6 +96,10 @@ pub struct EvalArgs {
     /// degrees (the initial rotations' known accuracy; default: no prior).
     #[arg(long, env = "FLOWDEPTH_EVAL_ROTATION_PRIOR_DEG")]
     pub rotation_prior_deg: Option<f64>,
+    /// Keep each flow proposal at its own scale (refine_options.align_scales false; see
+    /// README "One scale for a target's proposals").
+    #[arg(long, env = "FLOWDEPTH_EVAL_NO_ALIGN_SCALES")]
+    pub no_align_scales: bool,
     /// Sources per side: 1 (the paper) or 2 (the second beyond 2 T; widen --context to
     /// reach it).
     #[arg(long, env = "FLOWDEPTH_EVAL_SOURCES_PER_SIDE", default_value_t = 1)]
@@ -145,7 +149,7 @@ impl EvalArgs {
             (None, None) => Selection::All,
             (Some(_), Some(_)) => return Err(Error::invalid("--frames", "give --frames or --split, not both")),
         };
-        let refine_options = RefineOptions { rotation_prior_deg: self.rotation_prior_deg, ..RefineOptions::default() };
+        let refine_options = RefineOptions { rotation_prior_deg: self.rotation_prior_deg, align_scales: !self.no_align_scales, ..RefineOptions::default() };
         let options = Options {
             min_baseline_m: self.min_baseline,
             sources_per_side: self.sources_per_side,
