@@ -2,9 +2,9 @@
 # CI smoke test of training/ (well under 2 minutes): exports a few synthetic samples with
 # the given flowdepth binary, trains a few steps, exports ONNX, checks that the model loads
 # in ONNX Runtime with dynamic H/W and matches torch, that the sidecar is what
-# FusionModelConfig accepts, that contract.py agrees with its hand examples, and that
-# flowdepth runs the smoke model (and a probe model) exactly as contract.py does, and that
-# compare_validation.py scores it.
+# FusionModelConfig accepts, that contract.py and write_card.py agree with their hand
+# examples, that flowdepth runs the smoke model (and a probe model) exactly as contract.py
+# does, that compare_validation.py scores it and that write_card.py writes its card.
 #
 #   training/test_smoke.sh BIN        # BIN: a flowdepth binary, debug or release
 #   FLOWDEPTH_BIN=BIN training/test_smoke.sh
@@ -24,6 +24,7 @@ tmp="$(mktemp -d)"
 trap 'rm -rf "$tmp"' EXIT
 start=$SECONDS
 /usr/bin/python3 training/test_contract.py >/dev/null
+/usr/bin/python3 training/test_write_card.py >/dev/null
 .venv/bin/python training/test_contract.py >/dev/null
 "$bin" export-fusion-data --out "$tmp/data" --source synthetic:4 --seed 3 --threads 2 >/dev/null
 OPENBLAS_NUM_THREADS=1 /usr/bin/python3 training/train_fusion.py --data "$tmp/data" --out "$tmp/models" \
@@ -35,4 +36,6 @@ done
 .venv/bin/python training/probe_rust.py "$bin" --model "$tmp/models/fusion.onnx" >/dev/null
 .venv/bin/python training/compare_validation.py --data "$tmp/data" --sequence synthetic --all "$tmp/models/fusion.onnx" \
     | grep -q '| synthetic | 4 |' || { echo "test_smoke: compare_validation.py scored no sample" >&2; exit 1; }
+/usr/bin/python3 training/write_card.py --model "$tmp/models/fusion.onnx" --run "$tmp/run" --out "$tmp/fusion.md"
+grep -q '^## Input contract' "$tmp/fusion.md" || { echo "test_smoke: write_card.py wrote no card" >&2; exit 1; }
 echo "training smoke test passed in $((SECONDS - start)) s"

@@ -8,6 +8,8 @@ it on the first line after `$ `), else marked placeholders.
 
     /usr/bin/python3 training/write_card.py --model models/fusion.onnx --run RUN --out models/fusion.md \
         [--bench-fusion FILE] [--bench-pipeline FILE]
+    # a pipeline change around the same model: rewrite only the card's bench sections
+    /usr/bin/python3 training/write_card.py --rebench models/fusion.md --bench-fusion FILE --bench-pipeline FILE
 """
 
 import argparse
@@ -79,14 +81,75 @@ def acceptance(bench, pipeline_text):
     return rows
 
 
+BENCH_START = "## Ablation and confidence deciles (`flowdepth bench fusion`)"
+BENCH_END = "## Limitations"
+
+
+def bench_sections(bench_fusion, bench_pipeline):
+    """The card's sections from the benches' output files (None: a placeholder), from BENCH_START
+    up to BENCH_END."""
+    L = []
+    w = L.append
+    w(BENCH_START + "\n")
+    if bench_fusion:
+        text = open(bench_fusion).read().strip("\n")
+        w("Held-out 7-Scenes redkitchen 200-299 and ICL-NUIM 150-210 (never trained on), built-in flow, source poses perturbed "
+          "by exactly 1 deg / 5 cm (seeded), indoor cap 10 m; metric and median-scaled. The verbatim output of:\n")
+        lines = text.splitlines()
+        if lines and lines[0].startswith("$ "):
+            w(f"```sh\n{lines[0][2:]}\n```\n")
+            lines = lines[1:]
+        w("\n".join(lines).replace("## ", "### ") + "\n")
+    else:
+        w("**To be filled by `flowdepth bench fusion`** (held-out 7-Scenes redkitchen 200-299 and ICL-NUIM 150-210; best single "
+          "proposal, classical fusion, network without/with refinement, network + external, RGB only; metric and median-scaled; "
+          "mean abs_rel by decile of fused confidence). Pass its output to `write_card.py --bench-fusion`.\n")
+    w("## End-to-end latency (`flowdepth bench pipeline`)\n")
+    if bench_pipeline:
+        lines = open(bench_pipeline).read().strip("\n").splitlines()
+        if lines and lines[0].startswith("$ "):
+            w(f"```sh\n{lines[0][2:]}\n```\n")
+            lines = lines[1:]
+        w("\n".join(lines) + "\n")
+    else:
+        w("**To be filled by `flowdepth bench pipeline`** (pass its output to `write_card.py --bench-pipeline`).\n")
+
+    if bench_fusion:
+        pipeline_text = open(bench_pipeline).read() if bench_pipeline else None
+        rows = acceptance(parse_bench_fusion(open(bench_fusion).read()), pipeline_text)
+        w("## Acceptance items of issue 4 (computed by `write_card.py` from the bench output above)\n")
+        w("| data | item | measured | result |\n|---|---|---|---|")
+        for r in rows:
+            w("| " + " | ".join(r) + " |")
+        w("")
+    return L
+
+
+def rebench(card, bench_fusion, bench_pipeline):
+    """Rewrites only the bench sections of an existing card: after a change to the pipeline
+    around an unchanged model (the benches' numbers move, the training record does not)."""
+    text = open(card).read()
+    start, end = text.index(BENCH_START), text.index(BENCH_END)
+    with open(card, "w") as f:
+        f.write(text[:start] + "\n".join(bench_sections(bench_fusion, bench_pipeline)) + "\n" + text[end:])
+
+
 def main():
     p = argparse.ArgumentParser()
-    p.add_argument("--model", required=True)
-    p.add_argument("--run", required=True)
-    p.add_argument("--out", required=True)
+    p.add_argument("--model")
+    p.add_argument("--run")
+    p.add_argument("--out")
     p.add_argument("--bench-fusion", help="output of `flowdepth bench fusion` with this model")
     p.add_argument("--bench-pipeline", help="output of `flowdepth bench pipeline` with this model")
+    p.add_argument("--rebench", metavar="CARD", help="only rewrite CARD's bench sections (needs --bench-fusion and --bench-pipeline)")
     args = p.parse_args()
+    if args.rebench:
+        if not (args.bench_fusion and args.bench_pipeline):
+            p.error("--rebench needs --bench-fusion and --bench-pipeline")
+        rebench(args.rebench, args.bench_fusion, args.bench_pipeline)
+        return
+    if not (args.model and args.run and args.out):
+        p.error("--model, --run and --out are required (or --rebench CARD)")
     config = json.load(open(os.path.splitext(args.model)[0] + ".json"))
     prov = config["provenance"]
     check = load(os.path.join(args.run, "check.json")) or {}
@@ -277,38 +340,7 @@ def main():
     if "torch_parity_max_abs" in check:
         w(f"ONNX Runtime vs torch on the same inputs: max |difference| {check['torch_parity_max_abs']:.1e}.\n")
 
-    w("## Ablation and confidence deciles (`flowdepth bench fusion`)\n")
-    if args.bench_fusion:
-        text = open(args.bench_fusion).read().strip("\n")
-        w("Held-out 7-Scenes redkitchen 200-299 and ICL-NUIM 150-210 (never trained on), built-in flow, source poses perturbed "
-          "by exactly 1 deg / 5 cm (seeded), indoor cap 10 m; metric and median-scaled. The verbatim output of:\n")
-        lines = text.splitlines()
-        if lines and lines[0].startswith("$ "):
-            w(f"```sh\n{lines[0][2:]}\n```\n")
-            lines = lines[1:]
-        w("\n".join(lines).replace("## ", "### ") + "\n")
-    else:
-        w("**To be filled by `flowdepth bench fusion`** (held-out 7-Scenes redkitchen 200-299 and ICL-NUIM 150-210; best single "
-          "proposal, classical fusion, network without/with refinement, network + external, RGB only; metric and median-scaled; "
-          "mean abs_rel by decile of fused confidence). Pass its output to `write_card.py --bench-fusion`.\n")
-    w("## End-to-end latency (`flowdepth bench pipeline`)\n")
-    if args.bench_pipeline:
-        lines = open(args.bench_pipeline).read().strip("\n").splitlines()
-        if lines and lines[0].startswith("$ "):
-            w(f"```sh\n{lines[0][2:]}\n```\n")
-            lines = lines[1:]
-        w("\n".join(lines) + "\n")
-    else:
-        w("**To be filled by `flowdepth bench pipeline`** (pass its output to `write_card.py --bench-pipeline`).\n")
-
-    if args.bench_fusion:
-        pipeline_text = open(args.bench_pipeline).read() if args.bench_pipeline else None
-        rows = acceptance(parse_bench_fusion(open(args.bench_fusion).read()), pipeline_text)
-        w("## Acceptance items of issue 4 (computed by `write_card.py` from the bench output above)\n")
-        w("| data | item | measured | result |\n|---|---|---|---|")
-        for r in rows:
-            w("| " + " | ".join(r) + " |")
-        w("")
+    L.extend(bench_sections(args.bench_fusion, args.bench_pipeline))
     w("## Limitations\n")
     w("- Metric accuracy is bounded by the pose noise: with |t| kept by the refinement, a translation error scales a proposal; "
       "the network takes the consensus of the slots (and of an external proposal) and its global head corrects the scale "
