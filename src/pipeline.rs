@@ -324,7 +324,7 @@ fn estimate_target(
     let (order, mut slots): (Vec<usize>, Vec<Proposal>) = by_baseline.into_iter().unzip();
     if options.refine && options.refine_options.align_scales {
         let clock = Instant::now();
-        let baselines: Vec<f64> = order.iter().map(|&i| results[i].t_ts.translation.vector.norm()).collect();
+        let baselines: Vec<f64> = order.iter().map(|&i| results[i].baseline_m).collect();
         for (&i, factor) in order.iter().zip(align_scales(&mut slots, &baselines)) {
             results[i].t_ts.translation.vector *= factor;
         }

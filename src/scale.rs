@@ -23,7 +23,7 @@ pub const CONFIDENT: f32 = 0.5;
 pub const MIN_OVERLAP_FRACTION: f64 = 0.01;
 
 /// Rescales the depths of `proposals` (flow proposals of one target, by increasing
-/// baseline; `baselines` their |t| in metres) to a common scale, as the module says.
+/// baseline; `baselines` their baselines in metres) to a common scale, as the module says.
 /// Returns each proposal's factor (1 for those left as they were); the caller scales the
 /// translation of each relative pose by the same factor.
 pub fn align_scales(proposals: &mut [Proposal], baselines: &[f64]) -> Vec<f64> {

@@ -11,7 +11,7 @@ use flowdepth::fusion::classical::ClassicalFusion;
 use flowdepth::fusion::onnx::{OnnxFusion, OnnxFusionOptions};
 use flowdepth::fusion::{Fusion, FusionMode, Fusions};
 use flowdepth::grid::{Grid, ScalarMap};
-use flowdepth::pipeline::{ExternalProposal, Frame, Options, Request, estimate};
+use flowdepth::pipeline::{ExternalProposal, Frame, Options, Request, SourceResult, TargetResult, estimate};
 use flowdepth::proposal::Proposal;
 use flowdepth::refine::RefineOptions;
 use flowdepth::select::ScenePreset;
@@ -36,7 +36,7 @@ fn options(fusion: FusionMode) -> Options {
     Options { scene: ScenePreset::Indoor, fusion: Some(fusion), ..Options::default() }
 }
 
-fn run(frames: &[Frame], external: BTreeMap<usize, Vec<ExternalProposal>>, fusion: FusionMode) -> flowdepth::Result<Vec<flowdepth::pipeline::TargetResult>> {
+fn run(frames: &[Frame], external: BTreeMap<usize, Vec<ExternalProposal>>, fusion: FusionMode) -> flowdepth::Result<Vec<TargetResult>> {
     let opts = options(fusion);
     let request = Request { frames, targets: Some(&[2]), options: &opts, external: &external };
     estimate(&request, &BuiltinFlow::new(Preset::Fast), &Fusions::new(None))
@@ -137,8 +137,11 @@ fn a_target_s_proposals_are_brought_to_one_scale() {
         let request = Request { frames: &frames, targets: Some(&[2]), options: &opts, external: &BTreeMap::new() };
         estimate(&request, &BuiltinFlow::new(Preset::Fast), &Fusions::new(None)).unwrap().remove(0)
     };
-    let slot_of = |r: &flowdepth::pipeline::TargetResult, source: usize| {
-        let rank = r.sources.iter().filter(|s| s.baseline_m < r.sources.iter().find(|s| s.index == source).unwrap().baseline_m).count();
+    fn source(r: &TargetResult, i: usize) -> &SourceResult {
+        r.sources.iter().find(|s| s.index == i).unwrap()
+    }
+    let slot_of = |r: &TargetResult, i: usize| {
+        let rank = r.sources.iter().filter(|s| s.baseline_m < source(r, i).baseline_m).count();
         median_log_error(&r.slots[rank], &gt)
     };
     let own = estimate_with(false);
@@ -148,12 +151,11 @@ fn a_target_s_proposals_are_brought_to_one_scale() {
     let (back1, fwd1) = (slot_of(&one, 0), slot_of(&one, 4));
     assert!((back1 - fwd1).abs() < 0.02, "one scale: back {back1:.3}, fwd {fwd1:.3}");
     // Between the two, weighted by squared baseline (the forward one is the longer).
-    let b = |r: &flowdepth::pipeline::TargetResult, i: usize| r.sources.iter().find(|s| s.index == i).unwrap().baseline_m;
-    let (wb, wf) = (b(&one, 0).powi(2), b(&one, 4).powi(2));
+    let (wb, wf) = (source(&one, 0).baseline_m.powi(2), source(&one, 4).baseline_m.powi(2));
     let want = (wb * back + wf * fwd) / (wb + wf);
     assert!((back1 - want).abs() < 0.02, "common scale {back1:.3}, expected {want:.3}");
     // The translations used carry the same factors: their ratio is now the true one.
-    let used = |r: &flowdepth::pipeline::TargetResult, i: usize| r.sources.iter().find(|s| s.index == i).unwrap().t_ts.translation.vector.norm();
+    let used = |r: &TargetResult, i: usize| source(r, i).t_ts.translation.vector.norm();
     let true_ratio = (c4 - c2).norm() / (frames[0].c2w.translation.vector - c2).norm();
     assert!((used(&one, 4) / used(&one, 0) / true_ratio - 1.0).abs() < 0.03, "|t| ratio {} vs true {true_ratio}", used(&one, 4) / used(&one, 0));
     // Without refinement nothing is aligned.
