@@ -154,9 +154,28 @@ pub(super) fn used_frames(sequence: &Sequence, pairs: &[(usize, usize)]) -> (Seq
     (subset, pairs.iter().map(|&(t, s)| (at[&t], at[&s])).collect())
 }
 
-/// Per pair of a video: median relative error and coverage of the proposal from the
-/// flows `flows[i]` of `pairs[i]`, with the GT poses.
-pub fn score_video_pairs(sequence: &Sequence, frames: &[Frame], pairs: &[(usize, usize)], flows: &[FlowField]) -> Result<Vec<(f64, f64)>> {
+/// Median of gt / pred over the pixels that have both (only used where some have: a
+/// proposal without depth scores 1 whatever its scale).
+pub(super) fn median_scale(pred: &[f32], gt: &[f32], max_depth_m: f64) -> f64 {
+    median(&pred.iter().zip(gt).filter(|(p, g)| **p > 0.0 && **g > 0.0 && (**g as f64) < max_depth_m).map(|(p, g)| (*g / *p) as f64).collect::<Vec<_>>())
+}
+
+/// One video pair's proposal against the ground truth.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct VideoPairScore {
+    /// Median relative error ([`median_relative_error`], metric).
+    pub error: f64,
+    /// Fraction of the GT pixels with proposal depth.
+    pub coverage: f64,
+    /// The pair's scale error: the median of gt / d over the pixels with both.
+    pub scale: f64,
+    /// The median relative error of the proposal times `scale`.
+    pub error_scaled: f64,
+}
+
+/// Per pair of a video: the scores of the proposal from the flows `flows[i]` of
+/// `pairs[i]`, with the GT poses.
+pub fn score_video_pairs(sequence: &Sequence, frames: &[Frame], pairs: &[(usize, usize)], flows: &[FlowField]) -> Result<Vec<VideoPairScore>> {
     pairs
         .iter()
         .zip(flows)
@@ -166,9 +185,18 @@ pub fn score_video_pairs(sequence: &Sequence, frames: &[Frame], pairs: &[(usize,
             let view = TwoView { k_target: &tf.intrinsics, k_source: &sf.intrinsics, t_ts: &t_ts };
             let proposal = flow_to_depth(field, &view, default_sigma(tf.image.width));
             let gt = sequence.frames[t].ground_truth(tf.image.width, tf.image.height)?.unwrap_or_else(|| crate::grid::Grid::filled(0, 0, 0.0));
-            Ok(median_relative_error(&proposal, &gt, sequence.max_depth_m, 1.0))
+            let (error, coverage) = median_relative_error(&proposal, &gt, sequence.max_depth_m, 1.0);
+            let scale = median_scale(&proposal.depth.data, &gt.data, sequence.max_depth_m);
+            let error_scaled = if scale.is_finite() { median_relative_error(&proposal, &gt, sequence.max_depth_m, scale).0 } else { error };
+            Ok(VideoPairScore { error, coverage, scale, error_scaled })
         })
         .collect()
+}
+
+/// Medians over pairs: (error, coverage, error_scaled).
+fn video_medians(scores: &[VideoPairScore]) -> (f64, f64, f64) {
+    let of = |f: fn(&VideoPairScore) -> f64| median(&scores.iter().map(f).collect::<Vec<_>>());
+    (of(|s| s.error), of(|s| s.coverage), of(|s| s.error_scaled))
 }
 
 /// What `bench depth` prints besides its tables.
@@ -293,12 +321,13 @@ pub fn run_with(data_root: &Path, flow: &dyn FlowEstimator, threads: usize, opti
         })
         .collect::<Result<_>>()?;
     let ours_pairs = score_video_pairs(&sequence, &frames, &pairs, &ours)?;
-    let (ours_err, ours_cov) = medians(&ours_pairs);
+    let (ours_err, ours_cov, ours_scaled) = video_medians(&ours_pairs);
     let _ = writeln!(
         out,
         "\n## 7-Scenes redkitchen 200-299 (every 5th frame a target, sources at T = 0.12 m among all frames, GT poses)\n\n\
-         | flow | pairs | median over pairs of the median relative depth error | median coverage |\n|---|---|---|---|\n\
-         | built-in `{}` (with pose prior) | {} | {ours_err:.4} | {:.1}% |",
+         The last column takes out each pair's scale error (its proposal times the median of gt / d): a diagnostic, not the criterion.\n\n\
+         | flow | pairs | median over pairs of the median relative depth error | median coverage | the same, each pair's scale taken out |\n|---|---|---|---|---|\n\
+         | built-in `{}` (with pose prior) | {} | {ours_err:.4} | {:.1}% | {ours_scaled:.4} |",
         flow.name(),
         pairs.len(),
         100.0 * ours_cov
@@ -309,9 +338,9 @@ pub fn run_with(data_root: &Path, flow: &dyn FlowEstimator, threads: usize, opti
         Ok(runs) => {
             let flows: Vec<FlowField> = runs.into_iter().filter_map(|mut r| r.remove("medium").map(|f| f.0)).collect();
             let dis_pairs = score_video_pairs(&sequence, &frames, &pairs, &flows)?;
-            let (dis_err, dis_cov) = medians(&dis_pairs);
-            let _ = writeln!(out, "| OpenCV DIS MEDIUM (no prior) | {} | {dis_err:.4} | {:.1}% |", pairs.len(), 100.0 * dis_cov);
-            let _ = writeln!(out, "\nratio built-in / DIS MEDIUM: {:.3}", ours_err / dis_err);
+            let (dis_err, dis_cov, dis_scaled) = video_medians(&dis_pairs);
+            let _ = writeln!(out, "| OpenCV DIS MEDIUM (no prior) | {} | {dis_err:.4} | {:.1}% | {dis_scaled:.4} |", pairs.len(), 100.0 * dis_cov);
+            let _ = writeln!(out, "\nratio built-in / DIS MEDIUM: {:.3} (each pair's scale taken out: {:.3})", ours_err / dis_err, ours_scaled / dis_scaled);
             Some((dis_err, dis_pairs, flows))
         }
         Err(e) => {
@@ -323,25 +352,35 @@ pub fn run_with(data_root: &Path, flow: &dyn FlowEstimator, threads: usize, opti
         let _ = writeln!(
             out,
             "\n### 7-Scenes pairs (frame numbers in the sequence)\n\n\
-             | target | source | rotation | baseline | built-in median rel. error | DIS MEDIUM | built-in / DIS | coverage built-in / DIS | median \\|built-in - DIS\\| flow |\n\
-             |---|---|---|---|---|---|---|---|---|"
+             | target | source | rotation | baseline | built-in median rel. error | DIS MEDIUM | built-in / DIS | coverage built-in / DIS | median \\|built-in - DIS\\| flow | scale (median gt / d) built-in / DIS | error with it, built-in / DIS |\n\
+             |---|---|---|---|---|---|---|---|---|---|---|"
         );
         for (i, &(t, s)) in pairs.iter().enumerate() {
             let t_ts = relative_pose(&frames[t].c2w, &frames[s].c2w);
             let (name_t, name_s) = (&frames[t].name, &frames[s].name);
             let rot = rotation_error_deg(&t_ts, &crate::camera::Pose::identity());
             let base = t_ts.translation.vector.norm();
-            let o = ours_pairs[i].0;
-            let (d, cov, diff) = match &dis {
-                Some((_, dp, flows)) => (
-                    format!("{:.4}", dp[i].0),
-                    format!("{:.1}% / {:.1}%", 100.0 * ours_pairs[i].1, 100.0 * dp[i].1),
-                    format!("{:.2} px", median_flow_difference(&ours[i], &flows[i])),
+            let o = ours_pairs[i];
+            let dp = dis.as_ref().map(|(_, dp, flows)| (dp[i], median_flow_difference(&ours[i], &flows[i])));
+            let (d, ratio, cov, diff, scale, scaled) = match dp {
+                Some((d, diff)) => (
+                    format!("{:.4}", d.error),
+                    format!("{:.3}", o.error / d.error),
+                    format!("{:.1}% / {:.1}%", 100.0 * o.coverage, 100.0 * d.coverage),
+                    format!("{diff:.2} px"),
+                    format!("{:.3} / {:.3}", o.scale, d.scale),
+                    format!("{:.4} / {:.4}", o.error_scaled, d.error_scaled),
                 ),
-                None => ("-".into(), format!("{:.1}% / -", 100.0 * ours_pairs[i].1), "-".into()),
+                None => (
+                    "-".into(),
+                    "-".into(),
+                    format!("{:.1}% / -", 100.0 * o.coverage),
+                    "-".into(),
+                    format!("{:.3} / -", o.scale),
+                    format!("{:.4} / -", o.error_scaled),
+                ),
             };
-            let ratio = dis.as_ref().map_or("-".into(), |(_, dp, _)| format!("{:.3}", o / dp[i].0));
-            let _ = writeln!(out, "| {name_t} | {name_s} | {rot:.1} deg | {base:.3} m | {o:.4} | {d} | {ratio} | {cov} | {diff} |");
+            let _ = writeln!(out, "| {name_t} | {name_s} | {rot:.1} deg | {base:.3} m | {:.4} | {d} | {ratio} | {cov} | {diff} | {scale} | {scaled} |", o.error);
         }
     }
     criteria.extend(video_criteria(ours_err, dis.as_ref().map(|d| d.0)));
@@ -375,6 +414,22 @@ mod tests {
         assert_eq!(pass(0.05, Some(0.06)), [true, false]);
         assert_eq!(pass(0.06, Some(0.1)), [false, true]);
         assert_eq!(pass(0.05, None), [true, false]);
+    }
+
+    #[test]
+    fn a_pair_s_scale_error_is_measured_and_taken_out() {
+        use crate::grid::Grid;
+        // GT 1..4 m (one pixel invalid, one beyond the range); the proposal 1.25x too deep
+        // everywhere but one pixel without depth.
+        let gt = Grid::from_vec(3, 2, vec![1.0, 2.0, 3.0, 4.0, 0.0, 20.0]).unwrap();
+        let depth = Grid::from_vec(3, 2, vec![1.25, 2.5, 0.0, 5.0, 1.0, 25.0]).unwrap();
+        let proposal = Proposal { confidence: Grid::filled(3, 2, 1.0), depth };
+        let scale = median_scale(&proposal.depth.data, &gt.data, 10.0);
+        assert!((scale - 0.8).abs() < 1e-6, "{scale}");
+        let (metric, coverage) = median_relative_error(&proposal, &gt, 10.0, 1.0);
+        assert!((metric - 0.25).abs() < 1e-6 && (coverage - 0.75).abs() < 1e-9, "{metric} {coverage}");
+        // Scaled: errors 0, 0, 1 (no depth), 0.
+        assert!(median_relative_error(&proposal, &gt, 10.0, scale).0 < 1e-6);
     }
 
     #[test]

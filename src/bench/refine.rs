@@ -15,8 +15,8 @@ use std::path::Path;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::depth::{median_relative_error, used_frames, video_pairs};
-use super::{median, medians};
+use super::depth::{median_relative_error, median_scale, used_frames, video_pairs};
+use super::medians;
 use crate::camera::relative_pose;
 use crate::error::Result;
 use crate::eval::datasets::seven_scenes;
@@ -94,8 +94,3 @@ pub fn run(data_root: &Path, flow: &dyn FlowEstimator, noise: PoseNoise) -> Resu
     Ok(out)
 }
 
-/// Median of gt / pred over the pixels that have both (only used where some have: a
-/// proposal without depth scores 1 whatever its scale).
-fn median_scale(pred: &[f32], gt: &[f32], max_depth_m: f64) -> f64 {
-    median(&pred.iter().zip(gt).filter(|(p, g)| **p > 0.0 && **g > 0.0 && (**g as f64) < max_depth_m).map(|(p, g)| (*g / *p) as f64).collect::<Vec<_>>())
-}
