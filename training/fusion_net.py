@@ -24,8 +24,7 @@ towards it (and give RGB-only input, where ln s = 0, a metric scale). The same h
 ln b_g, the image's global (scale) uncertainty: the Laplace scale is b = b_local + b_g, so
 the confidence also falls on images whose scale the network is unsure of. Training
 (`forward(..., all_scales=True)`) also returns the coarser predictions (1/2, 1/4, 1/8),
-each upsampled to the input size, for the multi-scale loss, and (ln b_local, ln b_g) for
-the two parts of the uncertainty loss.
+each upsampled to the input size, for the multi-scale loss.
 """
 
 import torch
@@ -127,7 +126,7 @@ class FusionNet(nn.Module):
             return log_depth, log_scale
         size = rgb.shape[-2:]
         coarse = [prior + F.interpolate(r, size=size, mode="bilinear", align_corners=False) for r in residuals[:-1]]
-        return log_depth, log_scale, coarse, (local_log_b, global_log_b)
+        return log_depth, log_scale, coarse
 
 
 class ExportWrapper(nn.Module):

@@ -2,7 +2,7 @@
 # CI smoke test of training/ (well under 2 minutes): exports a few synthetic samples with
 # the given flowdepth binary, trains a few steps, exports ONNX, checks that the model loads
 # in ONNX Runtime with dynamic H/W and matches torch, that the sidecar is what
-# FusionModelConfig accepts, that contract.py, write_card.py and the uncertainty loss agree with their hand
+# FusionModelConfig accepts, that contract.py and write_card.py agree with their hand
 # examples, that flowdepth runs the smoke model (and a probe model) exactly as contract.py
 # does, that compare_validation.py scores it and that write_card.py writes its card.
 #
@@ -25,7 +25,6 @@ trap 'rm -rf "$tmp"' EXIT
 start=$SECONDS
 /usr/bin/python3 training/test_contract.py >/dev/null
 /usr/bin/python3 training/test_write_card.py >/dev/null
-/usr/bin/python3 training/test_losses.py >/dev/null
 .venv/bin/python training/test_contract.py >/dev/null
 "$bin" export-fusion-data --out "$tmp/data" --source synthetic:4 --seed 3 --threads 2 >/dev/null
 OPENBLAS_NUM_THREADS=1 /usr/bin/python3 training/train_fusion.py --data "$tmp/data" --out "$tmp/models" \

@@ -19,15 +19,9 @@ Loss (paper: lambda_d = 1, lambda_s = 0.5): at each of the 4 output scales (upsa
 the network resolution), the mean L1 of ln D - ln D_gt over pixels with ground truth plus
 0.5 / 2^scale x the edge-aware smoothness of the disparity (|Laplacian of 1/D|, 1/D
 normalised by its mean, weighted by exp(-10 |image gradient|)); plus, for the uncertainty
-output, 0.1 x a Laplace negative log-likelihood in two parts (ln D detached: the
-uncertainty is learnt from the depth's errors, it does not reshape them). The error
-e = ln D - ln D_gt of a pixel is the image's scale error m (the median of e over the image)
-plus a local error e - m; the local head's b_local is fitted to |e - m| per pixel and the
-global head's b_g to |m| per image (|x| / b + ln b each), so that b = b_local + b_g
-bounds the scale of |e| and 1 - exp(-tau / b) is (about) the probability that
-|ln D - ln D_gt| < tau. Fitting b = b_local + b_g to |e| directly would let every image's
-scale error, which the proposals do not show, swamp the local error in the confident
-pixels and flatten the local head's ranking there.
+output, 0.1 x the Laplace negative log-likelihood |ln D - ln D_gt| / b + ln b (ln D
+detached: the uncertainty is learnt from the depth's errors, it does not reshape them), so
+that 1 - exp(-tau / b) is the probability that |ln D - ln D_gt| < tau.
 
 Training-time input simulation: random slot dropout (each flow slot kept with p = 0.8;
 with p = 0.1 every slot is dropped: the RGB-only case), simulated external proposals (the
@@ -331,26 +325,15 @@ def depth_l1(ld, gt_log, mask, n):
     return (1 - SCALE_INVARIANT_WEIGHT) * metric + SCALE_INVARIANT_WEIGHT * invariant
 
 
-def uncertainty_nll(err, mask, n, local_log_b, global_log_b):
-    """The two-part Laplace NLL of the module doc: b_local against the local error
-    |e - m| per pixel, b_g against the image's scale error |m| (images with ground truth
-    only), the two means added."""
-    frame = image_median(err, mask)
-    local = (err - frame).abs()
-    nll_local = ((local * torch.exp(-local_log_b) + local_log_b) * mask).sum() / n
-    has_gt = (mask.flatten(1).sum(dim=1) > 0).float().view(-1, 1, 1, 1)
-    nll_frame = ((frame.abs() * torch.exp(-global_log_b) + global_log_b) * has_gt).sum() / has_gt.sum().clamp(min=1)
-    return nll_local + nll_frame
-
-
 def losses(net, rgb, prop, log_s, gt_log, mask):
-    log_depth, log_scale, coarse, (local_log_b, global_log_b) = net(rgb, prop, log_s, all_scales=True)
+    log_depth, log_scale, coarse = net(rgb, prop, log_s, all_scales=True)
     n = mask.sum().clamp(min=1)
     terms = {"depth": 0.0, "smooth": 0.0}
     for i, ld in enumerate([log_depth] + coarse[::-1]):
         terms["depth"] = terms["depth"] + depth_l1(ld, gt_log, mask, n) / SCALES
         terms["smooth"] = terms["smooth"] + smoothness(ld, rgb) / (2 ** i) / SCALES
-    nll = uncertainty_nll(log_depth.detach() - gt_log, mask, n, local_log_b, global_log_b)
+    err = (log_depth.detach() - gt_log).abs()
+    nll = ((err * torch.exp(-log_scale) + log_scale) * mask).sum() / n
     l1 = ((log_depth - gt_log).abs() * mask).sum() / n
     total = terms["depth"] + SMOOTH_WEIGHT * terms["smooth"] + NLL_WEIGHT * nll
     return total, {"total": float(total), "l1": float(l1), "smooth": float(terms["smooth"]), "nll": float(nll)}
@@ -377,11 +360,12 @@ def validate(net, val, seed):
         acc = {"l1": 0.0, "nll": 0.0, "abs_rel": 0.0, "abs_rel_med": 0.0}
         for s in val:
             rgb, prop, log_s, gt_log, mask = batch([s], rng, train=False, configs=[cfg])
-            ld, _, _, (local_log_b, global_log_b) = net(rgb, prop, log_s, all_scales=True)
+            ld, lb = net(rgb, prop, log_s)
             m = mask > 0
             n = m.sum().clamp(min=1)
-            acc["l1"] += float((ld - gt_log).abs()[m].sum() / n)
-            acc["nll"] += float(uncertainty_nll(ld - gt_log, mask, n, local_log_b, global_log_b))
+            err = (ld - gt_log).abs()
+            acc["l1"] += float(err[m].sum() / n)
+            acc["nll"] += float(((err * torch.exp(-lb) + lb)[m]).sum() / n)
             pred, gt = ld[m], gt_log[m]
             acc["abs_rel"] += float((torch.exp(pred - gt) - 1).abs().mean())
             acc["abs_rel_med"] += float((torch.exp(pred - pred.median() - gt + gt.median()) - 1).abs().mean())
@@ -585,7 +569,7 @@ def main():
         "steps": args.steps,
         "batch": args.batch,
         "optimizer": f"Adam lr {args.lr} (warmup {args.warmup}, cosine to 5%), betas 0.9/0.999, grad-norm clip 1",
-        "loss": f"L1 ln-depth ({SCALE_INVARIANT_WEIGHT} of it scale-invariant) + {SMOOTH_WEIGHT} x edge-aware disparity Laplacian (4 scales) + {NLL_WEIGHT} x Laplace NLL (b_local on the local error, b_g on the image's scale error)",
+        "loss": f"L1 ln-depth ({SCALE_INVARIANT_WEIGHT} of it scale-invariant) + {SMOOTH_WEIGHT} x edge-aware disparity Laplacian (4 scales) + {NLL_WEIGHT} x Laplace NLL",
         "network": {"widths": list(DEFAULT_WIDTHS), "parameters": parameter_count(net), "activation": "ReLU"},
         "time_s": {"load": round(load_s, 1), "train": round(train_s, 1), "process_cpu": round(cpu_s, 1),
                    "note": "wall-clock on a 2-core machine shared with other work; process_cpu / threads is the time on 2 dedicated cores"},

@@ -286,10 +286,7 @@ def main():
       "12 cm baseline scales a proposal by up to ~40%; with the plain L1 that per-image offset "
       "sets the sign of every pixel's gradient; the metric half trains the global correction g); plus 0.5 / 2^scale x the edge-aware smoothness of the disparity "
       "(|4-neighbour Laplacian of 1/D|, 1/D normalised by its image mean, weighted by exp(-10 |image gradient|)); plus "
-      "0.1 x a Laplace NLL with ln D detached (the uncertainty learns the depth's errors): with e = ln D - ln D_gt and m its "
-      "image median, |e - m| / b_local + ln b_local per pixel plus |m| / b_g + ln b_g per image, so the local head ranks the "
-      "pixels by their own error and the global head carries the image's scale error (fitting b = b_local + b_g to |e| "
-      "directly lets the scale error, which the proposals do not show, flatten the ranking of the confident pixels).")
+      "0.1 x the Laplace NLL |ln D - ln D_gt| / b + ln b with ln D detached (the uncertainty learns the depth's errors).")
     w("- Ground truth at network resolution: the mean of the valid depths of each 2x2 block (0 if none).")
     w("- Slot dropout: each flow slot kept with p = 0.8; with p = 0.1 every slot is dropped (RGB only).")
     w("- Simulated external proposals (p = 0.5 one, of which 30% two): the ground truth x a global scale U(0.8, 1.25) "
