@@ -85,38 +85,45 @@ BENCH_START = "## Ablation and confidence deciles (`flowdepth bench fusion`)"
 BENCH_END = "## Limitations"
 
 
+def read_bench(path):
+    """A bench output file: (its whole text, the lines to quote: the command of a first line
+    `$ CMD` as a sh block, then the output)."""
+    text = open(path).read()
+    lines = text.strip("\n").splitlines()
+    quoted = []
+    if lines and lines[0].startswith("$ "):
+        quoted, lines = [f"```sh\n{lines[0][2:]}\n```\n"], lines[1:]
+    return text, quoted + ["\n".join(lines)]
+
+
 def bench_sections(bench_fusion, bench_pipeline):
     """The card's sections from the benches' output files (None: a placeholder), from BENCH_START
     up to BENCH_END."""
+    fusion = read_bench(bench_fusion) if bench_fusion else None
+    pipeline = read_bench(bench_pipeline) if bench_pipeline else None
     L = []
     w = L.append
     w(BENCH_START + "\n")
-    if bench_fusion:
-        text = open(bench_fusion).read().strip("\n")
+    if fusion:
         w("Held-out 7-Scenes redkitchen 200-299 and ICL-NUIM 150-210 (never trained on), built-in flow, source poses perturbed "
           "by exactly 1 deg / 5 cm (seeded), indoor cap 10 m; metric and median-scaled. The verbatim output of:\n")
-        lines = text.splitlines()
-        if lines and lines[0].startswith("$ "):
-            w(f"```sh\n{lines[0][2:]}\n```\n")
-            lines = lines[1:]
-        w("\n".join(lines).replace("## ", "### ") + "\n")
+        *command, body = fusion[1]
+        L.extend(command)
+        w(body.replace("## ", "### ") + "\n")
     else:
         w("**To be filled by `flowdepth bench fusion`** (held-out 7-Scenes redkitchen 200-299 and ICL-NUIM 150-210; best single "
           "proposal, classical fusion, network without/with refinement, network + external, RGB only; metric and median-scaled; "
           "mean abs_rel by decile of fused confidence). Pass its output to `write_card.py --bench-fusion`.\n")
     w("## End-to-end latency (`flowdepth bench pipeline`)\n")
-    if bench_pipeline:
-        lines = open(bench_pipeline).read().strip("\n").splitlines()
-        if lines and lines[0].startswith("$ "):
-            w(f"```sh\n{lines[0][2:]}\n```\n")
-            lines = lines[1:]
-        w("\n".join(lines) + "\n")
+    if pipeline:
+        *command, body = pipeline[1]
+        L.extend(command)
+        w(body + "\n")
     else:
         w("**To be filled by `flowdepth bench pipeline`** (pass its output to `write_card.py --bench-pipeline`).\n")
 
-    if bench_fusion:
-        pipeline_text = open(bench_pipeline).read() if bench_pipeline else None
-        rows = acceptance(parse_bench_fusion(open(bench_fusion).read()), pipeline_text)
+    if fusion:
+        rows = acceptance(parse_bench_fusion(fusion[0]), pipeline[0] if pipeline else None)
         w("## Acceptance items of issue 4 (computed by `write_card.py` from the bench output above)\n")
         w("| data | item | measured | result |\n|---|---|---|---|")
         for r in rows:

@@ -361,26 +361,15 @@ pub fn run_with(data_root: &Path, flow: &dyn FlowEstimator, threads: usize, opti
             let rot = rotation_error_deg(&t_ts, &crate::camera::Pose::identity());
             let base = t_ts.translation.vector.norm();
             let o = ours_pairs[i];
-            let dp = dis.as_ref().map(|(_, dp, flows)| (dp[i], median_flow_difference(&ours[i], &flows[i])));
-            let (d, ratio, cov, diff, scale, scaled) = match dp {
-                Some((d, diff)) => (
-                    format!("{:.4}", d.error),
-                    format!("{:.3}", o.error / d.error),
-                    format!("{:.1}% / {:.1}%", 100.0 * o.coverage, 100.0 * d.coverage),
-                    format!("{diff:.2} px"),
-                    format!("{:.3} / {:.3}", o.scale, d.scale),
-                    format!("{:.4} / {:.4}", o.error_scaled, d.error_scaled),
-                ),
-                None => (
-                    "-".into(),
-                    "-".into(),
-                    format!("{:.1}% / -", 100.0 * o.coverage),
-                    "-".into(),
-                    format!("{:.3} / -", o.scale),
-                    format!("{:.4} / -", o.error_scaled),
-                ),
-            };
-            let _ = writeln!(out, "| {name_t} | {name_s} | {rot:.1} deg | {base:.3} m | {:.4} | {d} | {ratio} | {cov} | {diff} | {scale} | {scaled} |", o.error);
+            let d = dis.as_ref().map(|(_, dp, _)| dp[i]);
+            // "ours / DIS" cells; "-" where DIS could not run.
+            let both = |f: &dyn Fn(&VideoPairScore) -> String| format!("{} / {}", f(&o), d.as_ref().map_or("-".into(), f));
+            let cov = both(&|p| format!("{:.1}%", 100.0 * p.coverage));
+            let scale = both(&|p| format!("{:.3}", p.scale));
+            let scaled = both(&|p| format!("{:.4}", p.error_scaled));
+            let (d_err, ratio) = d.map_or(("-".into(), "-".into()), |d| (format!("{:.4}", d.error), format!("{:.3}", o.error / d.error)));
+            let diff = dis.as_ref().map_or("-".into(), |(_, _, flows)| format!("{:.2} px", median_flow_difference(&ours[i], &flows[i])));
+            let _ = writeln!(out, "| {name_t} | {name_s} | {rot:.1} deg | {base:.3} m | {:.4} | {d_err} | {ratio} | {cov} | {diff} | {scale} | {scaled} |", o.error);
         }
     }
     criteria.extend(video_criteria(ours_err, dis.as_ref().map(|d| d.0)));
