@@ -5,6 +5,9 @@
 //! The core knows nothing of transports: front ends (CLI, REST, gRPC) build a
 //! [`pipeline`] request and map [`error::Error`] to their own codes.
 
+// `!(x > 0.0)` is how this crate rejects NaN along with the out-of-range values.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 pub mod api;
 pub mod bench;
 pub mod camera;

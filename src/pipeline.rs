@@ -79,18 +79,14 @@ impl Options {
     }
 
     pub fn validate(&self) -> Result<()> {
-        if let Some(t) = self.min_baseline_m {
-            if !(t.is_finite() && t >= 0.0) {
-                return Err(Error::invalid("options.min_baseline_m", format!("must be a finite number >= 0, got {t}")));
-            }
+        if let Some(t) = self.min_baseline_m && !(t.is_finite() && t >= 0.0) {
+            return Err(Error::invalid("options.min_baseline_m", format!("must be a finite number >= 0, got {t}")));
         }
         if !(1..=SLOTS / 2).contains(&self.sources_per_side) {
             return Err(Error::invalid("options.sources_per_side", format!("must be 1 or {}, got {}", SLOTS / 2, self.sources_per_side)));
         }
-        if let Some(s) = self.sigma {
-            if !(s.is_finite() && s > 0.0) {
-                return Err(Error::invalid("options.sigma", format!("must be a finite number > 0, got {s}")));
-            }
+        if let Some(s) = self.sigma && !(s.is_finite() && s > 0.0) {
+            return Err(Error::invalid("options.sigma", format!("must be a finite number > 0, got {s}")));
         }
         self.refine_options.validate()
     }

@@ -59,10 +59,8 @@ impl RefineOptions {
         if self.max_pixels == 0 || self.max_rounds == 0 || self.max_iterations == 0 {
             return Err(Error::invalid("options.refine_options", "max_pixels, max_rounds and max_iterations must be >= 1"));
         }
-        if let Some(sd) = self.rotation_prior_deg {
-            if !(sd.is_finite() && sd > 0.0) {
-                return Err(Error::invalid("options.refine_options.rotation_prior_deg", format!("must be a finite number > 0, got {sd}")));
-            }
+        if let Some(sd) = self.rotation_prior_deg && !(sd.is_finite() && sd > 0.0) {
+            return Err(Error::invalid("options.refine_options.rotation_prior_deg", format!("must be a finite number > 0, got {sd}")));
         }
         Ok(())
     }
@@ -238,10 +236,8 @@ impl<'a> PoseProblem<'a> {
     /// Cost -L / n and its gradient at y (cached: the line search asks for both).
     fn evaluate(&self, y: &[f64]) -> (f64, Vec<f64>) {
         let mut book = self.best.lock().unwrap_or_else(|e| e.into_inner());
-        if let Some((ly, cost, grad)) = &book.last {
-            if ly.as_slice() == y {
-                return (*cost, grad.clone());
-            }
+        if let Some((ly, cost, grad)) = &book.last && ly.as_slice() == y {
+            return (*cost, grad.clone());
         }
         let pose = problem_pose(&self.base, y, self.t_norm);
         let view = TwoView { k_target: self.k_target, k_source: self.k_source, t_ts: &pose };

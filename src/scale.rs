@@ -99,8 +99,8 @@ mod tests {
         let common = ((0.01 * 0.8f64.ln() + 0.04 * 1.5f64.ln()) / 0.05).exp();
         assert!((factors[0] - common / 0.8).abs() < 1e-5, "{factors:?}");
         assert!((factors[1] - common / 1.5).abs() < 1e-5, "{factors:?}");
-        for i in 50..200 {
-            let want = common as f32 * truth[i];
+        for (i, t) in truth.iter().enumerate().take(200).skip(50) {
+            let want = common as f32 * t;
             assert!((ps[0].depth.data[i] - want).abs() < 1e-4 * want);
             assert!((ps[1].depth.data[i] - want).abs() < 1e-4 * want);
         }

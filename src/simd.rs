@@ -54,7 +54,8 @@ pub(crate) use multiversion;
 /// polynomial of e^(r ln 2) (relative error below 1e-13).
 #[inline(always)]
 pub fn exp_neg(x: f64) -> f64 {
-    // f64::max returns the non-NaN operand, so NaN becomes 0.
+    // f64::max returns the non-NaN operand, so NaN becomes 0 (clamp would keep the NaN).
+    #[allow(clippy::manual_clamp)]
     let y = -x.max(0.0).min(700.0) * std::f64::consts::LOG2_E;
     // Round to nearest by the 1.5 * 2^52 trick; the low mantissa bits of `t` hold k.
     const MAGIC: f64 = 6_755_399_441_055_744.0;

@@ -199,9 +199,9 @@ fn onnx_fusion_follows_the_tensor_contract() {
         // The prediction: the network returns slot 0's reduced ln d - ln s; the Rust side adds
         // ln s back, so D = exp(bilinear(block mean of ln d)) whatever s is.
         let expected = block_mean_log_upsampled(&depth, w, h);
-        for i in 0..w * h {
-            let want = expected[i].exp();
-            assert!((fused.depth.data[i] - want).abs() <= 1e-4 * want, "flip_average {flip_average}, pixel {i}: {} vs {want}", fused.depth.data[i]);
+        for (i, (&got, e)) in fused.depth.data.iter().zip(&expected).enumerate() {
+            let want = e.exp();
+            assert!((got - want).abs() <= 1e-4 * want, "flip_average {flip_average}, pixel {i}: {got} vs {want}");
         }
         // Confidence 1 - exp(-tau / b) with b = 0.05, tau = 0.1.
         let c = 1.0 - (-0.1f32 / 0.05).exp();
@@ -234,9 +234,9 @@ fn onnx_fusion_feeds_ln_s_to_models_that_take_it() {
     assert!(s > 2.0, "the test needs s far from 1, got {s}");
     let fused = net.fuse(&image, &slots).unwrap();
     let expected = block_mean_log_upsampled(&depth, w, h);
-    for i in 0..w * h {
-        let want = s * expected[i].exp();
-        assert!((fused.depth.data[i] - want).abs() <= 1e-4 * want, "pixel {i}: {} vs {want} (s = {s})", fused.depth.data[i]);
+    for (i, (&got, e)) in fused.depth.data.iter().zip(&expected).enumerate() {
+        let want = s * e.exp();
+        assert!((got - want).abs() <= 1e-4 * want, "pixel {i}: {got} vs {want} (s = {s})");
     }
     // Without proposals s = 1 and ln s = 0: depth 1.
     assert!(net.fuse(&image, &[]).unwrap().depth.data.iter().all(|&d| (d - 1.0).abs() < 1e-6));
@@ -284,14 +284,8 @@ fn fusion_model_errors_are_clear_at_start_up() {
 
 /// Mean abs_rel over the pixels where both `pred` and `gt` have depth.
 fn abs_rel(pred: &ScalarMap, gt: &ScalarMap, mask: &[bool]) -> f64 {
-    let (mut sum, mut n) = (0.0, 0);
-    for i in 0..gt.len() {
-        if mask[i] {
-            sum += ((pred.data[i] - gt.data[i]) / gt.data[i]).abs() as f64;
-            n += 1;
-        }
-    }
-    sum / n as f64
+    let errors: Vec<f64> = pred.data.iter().zip(&gt.data).zip(mask).filter(|(_, m)| **m).map(|((p, g), _)| ((p - g) / g).abs() as f64).collect();
+    errors.iter().sum::<f64>() / errors.len() as f64
 }
 
 /// Over four synthetic rooms (real proposals: built-in flow and refinement), classical

@@ -45,7 +45,9 @@ impl Engine {
     }
 
     /// The flow a request asked for: a preset alone means the builtin flow, nothing at all
-    /// the server's default; the server's own estimator serves whatever matches it.
+    /// the server's default; the server's own estimator serves whatever matches it. A
+    /// `&Box`: the box is the sized `FlowProvider` the pipeline takes.
+    #[allow(clippy::borrowed_box)]
     pub fn flow_for(&self, choice: &FlowChoice) -> Result<&Box<dyn FlowEstimator>> {
         let backend = choice.backend.unwrap_or(if choice.preset.is_some() { FlowBackend::Builtin } else { self.default_backend });
         match backend {

@@ -59,8 +59,8 @@ pub fn run(data_root: &Path, flow: &dyn FlowEstimator, noise: PoseNoise) -> Resu
             let (tf, sf) = (&frames[t], &frames[s]);
             let truth = relative_pose(&tf.c2w, &sf.c2w);
             let initial = relative_pose(&tf.c2w, &noise.apply(&sf.c2w, true, &mut rng));
-            if !truths.contains_key(&t) {
-                truths.insert(t, sequence.frames[t].ground_truth(tf.image.width, tf.image.height)?);
+            if let std::collections::btree_map::Entry::Vacant(e) = truths.entry(t) {
+                e.insert(sequence.frames[t].ground_truth(tf.image.width, tf.image.height)?);
             }
             let Some(gt) = &truths[&t] else { continue };
             let prior = PosePrior { k_target: tf.intrinsics, k_source: sf.intrinsics, t_ts: initial };

@@ -183,7 +183,7 @@ impl EvalArgs {
 
 fn summary_line(metrics_json: &std::path::Path) -> String {
     let v: Option<serde_json::Value> = std::fs::read(metrics_json).ok().and_then(|b| serde_json::from_slice(&b).ok());
-    let get = |v: &serde_json::Value, path: &[&str]| path.iter().fold(Some(v), |v, k| v.and_then(|v| v.get(k))).and_then(|x| x.as_f64());
+    let get = |v: &serde_json::Value, path: &[&str]| path.iter().try_fold(v, |v, k| v.get(k)).and_then(|x| x.as_f64());
     match v {
         Some(v) => match (get(&v, &["metrics", "metric", "abs_rel"]), get(&v, &["metrics", "median_scaled", "abs_rel"]), get(&v, &["frames", "ok"])) {
             (Some(a), Some(b), Some(n)) => format!("abs_rel {a:.4} metric, {b:.4} median-scaled over {n} frames"),

@@ -98,7 +98,7 @@ fn write_sample(dir: &Path, id: &str, frame: &Frame, gt: &ScalarMap, result: &Ta
     let sample = dir.join(id);
     std::fs::create_dir_all(&sample).map_err(|e| Error::file(&sample, e))?;
     let write = |name: &str, bytes: Vec<u8>| std::fs::write(sample.join(name), bytes).map_err(|e| Error::file(sample.join(name), e));
-    write("rgb.png", encode_png_rgb(&frame.image).map_err(|e| Error::Internal(e))?)?;
+    write("rgb.png", encode_png_rgb(&frame.image).map_err(Error::Internal)?)?;
     write("gt.npy", encode_npy_map(gt))?;
     let (w, h) = (frame.image.width, frame.image.height);
     // 4 x 2 x H x W as one (4 * 2 * H) x W map: the NPY header says (H', W'); the reader

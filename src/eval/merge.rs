@@ -89,10 +89,8 @@ pub fn merge(inputs: &[PathBuf], out: &Path) -> Result<PathBuf> {
             (None, None) if shards.is_empty() => {}
             _ => return Err(Error::file(dir.join("metrics.json"), "mixes shards of different counts, or shards with unsharded outputs")),
         }
-        if let Some(s) = run.shard {
-            if !shards.insert(s.index) {
-                return Err(Error::file(dir.join("metrics.json"), format!("shard {}/{} is given twice", s.index, s.count)));
-            }
+        if let Some(s) = run.shard && !shards.insert(s.index) {
+            return Err(Error::file(dir.join("metrics.json"), format!("shard {}/{} is given twice", s.index, s.count)));
         }
         wall_s += run.wall_s;
         for mut row in part {

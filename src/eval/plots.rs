@@ -142,7 +142,7 @@ pub fn panel(heading: &str, image: &RgbImage, gt: &ScalarMap, pred: &ScalarMap, 
     let shrink_rgb =
         |img: &RgbImage| if (img.width, img.height) == (tile_w, tile_h) { img.clone() } else { super::datasets::resize_rgb(img, tile_w, tile_h) };
     let small = |m: &ScalarMap| resize_nearest(m, tile_w, tile_h);
-    let tiles = vec![
+    let tiles = [
         Tile { title: "target image".into(), image: shrink_rgb(image), bar: None },
         Tile { title: "ground truth depth".into(), image: depth_to_rgb(&small(gt), Some((near, far))), bar: Some(depth_bar(near, far)) },
         Tile { title: "predicted depth".into(), image: depth_to_rgb(&small(pred), Some((near, far))), bar: Some(depth_bar(near, far)) },
@@ -212,8 +212,11 @@ pub fn panel(heading: &str, image: &RgbImage, gt: &ScalarMap, pred: &ScalarMap, 
     })
 }
 
+/// One series of a [`line_plot`]: name, colour and points.
+pub type Series<'a> = (&'a str, RGBColor, Vec<(f64, f64)>);
+
 /// A line plot with points: `series` of (name, colour, points).
-pub fn line_plot(title: &str, x_label: &str, y_label: &str, series: &[(&str, RGBColor, Vec<(f64, f64)>)]) -> Result<RgbImage> {
+pub fn line_plot(title: &str, x_label: &str, y_label: &str, series: &[Series]) -> Result<RgbImage> {
     let (width, height) = (820usize, 480usize);
     let all: Vec<(f64, f64)> = series.iter().flat_map(|s| s.2.iter().copied()).filter(|p| p.0.is_finite() && p.1.is_finite()).collect();
     let (x0, x1) = all.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.0), b.max(p.0)));

@@ -196,9 +196,9 @@ tr.failed td {{ background: #fdd; }} tr.skipped td {{ color: #888; }}
     );
     let _ = writeln!(s, "<p>{}</p>", settings(record, run, |t| format!("<code>{}</code>", html_escape(t))));
     let f = &agg.frames;
-    let _ = write!(
+    let _ = writeln!(
         s,
-        "<p>Frames: {} rows, {} evaluated, {} without a source, {} without ground truth, {} without prediction, {} failed.</p>\n",
+        "<p>Frames: {} rows, {} evaluated, {} without a source, {} without ground truth, {} without prediction, {} failed.</p>",
         f.rows, f.ok, f.no_source, f.no_ground_truth, f.no_prediction, f.failed
     );
     if let Some(m) = &agg.metrics {
@@ -212,7 +212,7 @@ tr.failed td {{ background: #fdd; }} tr.skipped td {{ color: #888; }}
             for cell in metric_cells(mm, agg.coverage.map(|c| c.mean)) {
                 let _ = write!(s, "<td>{cell}</td>");
             }
-            let _ = write!(s, "<td>{}</td></tr>\n", mm.images);
+            let _ = writeln!(s, "<td>{}</td></tr>", mm.images);
         }
         s.push_str("</table>\n<p>Means over images of per-image metrics; metric = the prediction as it is, median-scaled = multiplied by median(gt)/median(pred) per image (the paper's protocol).</p>\n");
     }
@@ -221,9 +221,9 @@ tr.failed td {{ background: #fdd; }} tr.skipped td {{ color: #888; }}
     }
     let (panels, curves): (Vec<&Picture>, Vec<&Picture>) = pictures.iter().partition(|p| p.file.starts_with("panel_"));
     let figure = |s: &mut String, p: &Picture| {
-        let _ = write!(
+        let _ = writeln!(
             s,
-            "<figure><img src=\"data:image/png;base64,{}\" alt=\"{}\"><figcaption>{}</figcaption></figure>\n",
+            "<figure><img src=\"data:image/png;base64,{}\" alt=\"{}\"><figcaption>{}</figcaption></figure>",
             base64(&p.png),
             html_escape(&p.file),
             html_escape(&p.caption)
@@ -240,7 +240,7 @@ tr.failed td {{ background: #fdd; }} tr.skipped td {{ color: #888; }}
     if !agg.timing_ms.is_empty() {
         s.push_str("<h2>Timing per frame (ms)</h2>\n<table><tr><th class=\"l\">stage</th><th>mean</th><th>median</th><th>p90</th><th>total</th></tr>\n");
         for (stage, t) in &agg.timing_ms {
-            let _ = write!(s, "<tr><td class=\"l\">{stage}</td><td>{:.1}</td><td>{:.1}</td><td>{:.1}</td><td>{:.0}</td></tr>\n", t.mean, t.median, t.p90, t.total);
+            let _ = writeln!(s, "<tr><td class=\"l\">{stage}</td><td>{:.1}</td><td>{:.1}</td><td>{:.1}</td><td>{:.0}</td></tr>", t.mean, t.median, t.p90, t.total);
         }
         let _ = write!(s, "</table>\n<p>Wall clock {:.1} s, {:.2} frames/s.</p>\n", run.wall_s, run.frames_per_s);
     }
@@ -252,9 +252,9 @@ tr.failed td {{ background: #fdd; }} tr.skipped td {{ color: #888; }}
             _ => " class=\"skipped\"",
         };
         let m = |f: fn(&DepthMetrics) -> f64, v: &Option<DepthMetrics>| v.as_ref().map_or("-".into(), |m| fmt(f(m)));
-        let _ = write!(
+        let _ = writeln!(
             s,
-            "<tr{class}><td class=\"l\">{}</td><td class=\"l\">{}</td><td class=\"l\">{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.1}%</td><td>{:.0}</td></tr>\n",
+            "<tr{class}><td class=\"l\">{}</td><td class=\"l\">{}</td><td class=\"l\">{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.1}%</td><td>{:.0}</td></tr>",
             html_escape(&r.id),
             html_escape(&match &r.message {
                 Some(msg) if r.status != Status::Ok => format!("{}: {msg}", r.status.as_str()),
@@ -287,10 +287,8 @@ pub fn write_outputs(out: &Path, record: &ConfigRecord, run: &RunRecord, rows: &
     write(&out.join("per_frame.csv"), write_rows_csv(rows))?;
     let mut pictures = Vec::new();
     for h in &agg.highlights {
-        if let Some(row) = rows.iter().find(|r| r.order == h.order) {
-            if let Some(p) = frame_panel(out, row, h.which, record.max_depth)? {
-                pictures.push(p);
-            }
+        if let Some(row) = rows.iter().find(|r| r.order == h.order) && let Some(p) = frame_panel(out, row, h.which, record.max_depth)? {
+            pictures.push(p);
         }
     }
     if !agg.abs_rel_by_depth.x.is_empty() {

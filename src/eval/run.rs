@@ -321,10 +321,8 @@ fn plan(config: &EvalConfig) -> Result<(Dataset, Vec<Target>)> {
             let numbered = seq.frames.iter().all(|f| f.number().is_some());
             for (i, f) in seq.frames.iter().enumerate() {
                 let key = if numbered { f.number().unwrap_or(i) } else { i };
-                if let Selection::Frames { start, end } = config.selection {
-                    if !(start..end).contains(&key) {
-                        continue;
-                    }
+                if let Selection::Frames { start, end } = config.selection && !(start..end).contains(&key) {
+                    continue;
                 }
                 targets.push(Target { sequence: 0, index: i });
             }
@@ -363,10 +361,8 @@ impl ImageCache {
             return Ok(img.clone());
         }
         let image = dataset.sequences[seq].1.frames[index].load()?.image;
-        if self.order.len() >= Self::CAPACITY {
-            if let Some(old) = self.order.pop_front() {
-                self.map.remove(&old);
-            }
+        if self.order.len() >= Self::CAPACITY && let Some(old) = self.order.pop_front() {
+            self.map.remove(&old);
         }
         self.order.push_back((seq, index));
         self.map.insert((seq, index), image.clone());
