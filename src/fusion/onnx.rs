@@ -28,6 +28,7 @@ use std::path::{Path, PathBuf};
 
 use ort::session::SessionInputValue;
 use ort::value::Tensor;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::{Fusion, FusionMode, SLOTS};
@@ -187,25 +188,27 @@ impl Layout {
     }
 }
 
-/// Box average of `f` x `f` blocks of a plane (edge blocks hold fewer pixels), with
-/// per-pixel weights; a block without weight gets 0. Returns (value, mean weight).
-fn reduce(values: &[f32], weights: &[f32], l: &Layout, f: usize) -> (Vec<f32>, Vec<f32>) {
+/// Box average of `f` x `f` blocks (edge blocks hold fewer pixels) of `value(i)` weighted
+/// by `weight(i)`, i the pixel's row-major index; a block without weight gets 0. Returns
+/// (value, mean weight). Parallel over rows of blocks.
+fn reduce(l: &Layout, f: usize, value: impl Fn(usize) -> f32 + Sync, weight: impl Fn(usize) -> f32 + Sync) -> (Vec<f32>, Vec<f32>) {
     let mut v = vec![0f32; l.rw * l.rh];
-    let mut wsum = vec![0f32; l.rw * l.rh];
-    let mut count = vec![0f32; l.rw * l.rh];
-    for r in 0..l.h {
-        for c in 0..l.w {
-            let (i, o) = (r * l.w + c, (r / f) * l.rw + c / f);
-            v[o] += weights[i] * values[i];
-            wsum[o] += weights[i];
-            count[o] += 1.0;
+    let mut mean_weight = vec![0f32; l.rw * l.rh];
+    v.par_chunks_mut(l.rw).zip(mean_weight.par_chunks_mut(l.rw)).enumerate().for_each(|(by, (v, mean_weight))| {
+        let rows = by * f..((by + 1) * f).min(l.h);
+        for (bx, (v, mean_weight)) in v.iter_mut().zip(mean_weight).enumerate() {
+            let cols = bx * f..((bx + 1) * f).min(l.w);
+            let (mut sum, mut wsum) = (0f32, 0f32);
+            for i in rows.clone().flat_map(|r| cols.clone().map(move |c| r * l.w + c)) {
+                let w = weight(i);
+                sum += w * value(i);
+                wsum += w;
+            }
+            *v = if wsum > 0.0 { sum / wsum } else { 0.0 };
+            *mean_weight = wsum / (rows.len() * cols.len()) as f32;
         }
-    }
-    for o in 0..v.len() {
-        v[o] = if wsum[o] > 0.0 { v[o] / wsum[o] } else { 0.0 };
-        wsum[o] /= count[o];
-    }
-    (v, wsum)
+    });
+    (v, mean_weight)
 }
 
 /// Pads a reduced plane (mirrored left-right when `flip`) to the padded size, replicating
@@ -247,22 +250,16 @@ impl OnnxFusion {
     /// The inputs at network resolution, before padding.
     fn reduced(&self, target: &RgbImage, slots: &[Proposal], l: &Layout) -> Reduced {
         let f = self.config.downsample;
-        let ones = vec![1f32; l.w * l.h];
-        let rgb = (0..3)
-            .map(|ch| {
-                let plane: Vec<f32> = target.data.iter().map(|p| p[ch] as f32 / 255.0).collect();
-                reduce(&plane, &ones, l, f).0
-            })
-            .collect();
+        let rgb = (0..3).map(|ch| reduce(l, f, |i| target.data[i][ch] as f32 / 255.0, |_| 1.0).0).collect();
         let s = proposal_scale(slots).unwrap_or(1.0);
         let ln_s = s.ln();
         let mut proposals = Vec::with_capacity(2 * SLOTS);
         for k in 0..SLOTS {
             match slots.get(k) {
                 Some(p) => {
-                    let valid: Vec<f32> = p.depth.data.iter().zip(&p.confidence.data).map(|(&d, &c)| if d > 0.0 { c } else { 0.0 }).collect();
-                    let log: Vec<f32> = p.depth.data.iter().map(|&d| if d > 0.0 { d.ln() - ln_s } else { 0.0 }).collect();
-                    let (ld, conf) = reduce(&log, &valid, l, f);
+                    let (depth, confidence) = (&p.depth.data, &p.confidence.data);
+                    let log = |i: usize| if depth[i] > 0.0 { depth[i].ln() - ln_s } else { 0.0 };
+                    let (ld, conf) = reduce(l, f, log, |i| if depth[i] > 0.0 { confidence[i] } else { 0.0 });
                     proposals.extend([ld, conf]);
                 }
                 None => proposals.extend([vec![0.0; l.rw * l.rh], vec![0.0; l.rw * l.rh]]),
@@ -325,11 +322,11 @@ impl Fusion for OnnxFusion {
             log_depth.iter_mut().zip(&mirror_depth).for_each(|(a, b)| *a = 0.5 * (*a + b));
             log_scale.iter_mut().zip(&mirror_scale).for_each(|(a, b)| *a = (0.5 * (a.clamp(-30.0, 30.0).exp() + b.clamp(-30.0, 30.0).exp())).ln());
         }
-        let log_depth = resize_bilinear(&log_depth, l.rw, l.rh, w, h);
-        let log_scale = resize_bilinear(&log_scale, l.rw, l.rh, w, h);
         let tau = self.config.confidence_tau;
-        let depth = log_depth.iter().map(|&x| inputs.s * x.clamp(-30.0, 30.0).exp()).collect();
-        let confidence = log_scale.iter().map(|&lb| 1.0 - (-tau / lb.clamp(-30.0, 30.0).exp()).exp()).collect();
+        let (depth, confidence) = rayon::join(
+            || resize_bilinear(&log_depth, l.rw, l.rh, w, h).into_iter().map(|x| inputs.s * x.clamp(-30.0, 30.0).exp()).collect(),
+            || resize_bilinear(&log_scale, l.rw, l.rh, w, h).into_iter().map(|lb| 1.0 - (-tau / lb.clamp(-30.0, 30.0).exp()).exp()).collect(),
+        );
         Ok(Proposal { depth: Grid { width: w, height: h, data: depth }, confidence: Grid { width: w, height: h, data: confidence } })
     }
 }
@@ -357,7 +354,7 @@ mod tests {
         assert_eq!((l.rw, l.rh, l.pw, l.ph), (2, 1, 4, 4));
         let values = [1.0, 3.0, 10.0, 5.0, 7.0, 20.0];
         let weights = [1.0, 1.0, 0.0, 0.0, 2.0, 1.0];
-        let (v, w) = reduce(&values, &weights, &l, 2);
+        let (v, w) = reduce(&l, 2, |i| values[i], |i| weights[i]);
         assert_eq!(v, vec![(1.0 + 3.0 + 14.0) / 4.0, 20.0]);
         assert_eq!(w, vec![1.0, 0.5]);
         let mut padded = Vec::new();
