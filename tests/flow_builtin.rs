@@ -278,3 +278,22 @@ fn a_correct_prior_does_not_hurt_real_stereo_depth() {
         }
     }
 }
+
+#[test]
+fn kitti_odometry_poses_perturbed_by_1_and_5_deg_are_refined_back() {
+    // The flow issue's refinement criterion on the committed frames 20-27 of KITTI_sequence_1
+    // (`flowdepth bench depth` gives the figure over 51 pairs of the whole sequence).
+    let seq = flowdepth::eval::datasets::kitti_odometry::load(&common::data_dir().join("kitti_odometry/KITTI_sequence_1")).unwrap();
+    // poses.txt holds all 50 poses; only these frames' images are committed.
+    let frames = seq.frames.iter().filter(|f| f.image.exists()).map(|f| f.load()).collect::<flowdepth::Result<Vec<_>>>().unwrap();
+    let r = flowdepth::bench::depth::refine_from_perturbed(&frames, seq.scene.min_baseline_m(), 1.0, 5.0, &BuiltinFlow::default(), 7).unwrap();
+    assert!(r.pairs >= 6, "{} pairs", r.pairs);
+    let median = |f: fn(&(f64, f64)) -> f64| {
+        let mut v: Vec<f64> = r.errors.iter().map(f).collect();
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (rot, dir) = (median(|e| e.0), median(|e| e.1));
+    println!("{} pairs: median {rot:.3} deg rotation, {dir:.3} deg translation direction ({:?})", r.pairs, r.errors);
+    assert!(rot <= 0.1 && dir <= 1.0, "median {rot:.3} deg / {dir:.3} deg over {:?}", r.errors);
+}
