@@ -288,12 +288,7 @@ fn kitti_odometry_poses_perturbed_by_1_and_5_deg_are_refined_back() {
     let frames = seq.frames.iter().filter(|f| f.image.exists()).map(|f| f.load()).collect::<flowdepth::Result<Vec<_>>>().unwrap();
     let r = flowdepth::bench::depth::refine_from_perturbed(&frames, seq.scene.min_baseline_m(), 1.0, 5.0, &BuiltinFlow::default(), 7).unwrap();
     assert!(r.pairs >= 6, "{} pairs", r.pairs);
-    let median = |f: fn(&(f64, f64)) -> f64| {
-        let mut v: Vec<f64> = r.errors.iter().map(f).collect();
-        v.sort_by(f64::total_cmp);
-        v[v.len() / 2]
-    };
-    let (rot, dir) = (median(|e| e.0), median(|e| e.1));
+    let (rot, dir) = flowdepth::bench::medians(&r.errors);
     println!("{} pairs: median {rot:.3} deg rotation, {dir:.3} deg translation direction ({:?})", r.pairs, r.errors);
     assert!(rot <= 0.1 && dir <= 1.0, "median {rot:.3} deg / {dir:.3} deg over {:?}", r.errors);
 }

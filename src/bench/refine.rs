@@ -9,6 +9,8 @@
 //! the fusion network's training frames, where the prior's weight was chosen; 200-299 the
 //! held-out ones.
 
+use std::collections::BTreeMap;
+use std::collections::btree_map::Entry;
 use std::fmt::Write as _;
 use std::path::Path;
 
@@ -52,14 +54,14 @@ pub fn run(data_root: &Path, flow: &dyn FlowEstimator, noise: PoseNoise) -> Resu
     for range in RANGES {
         let (sequence, pairs) = used_frames(&all, &video_pairs(&all, range.clone(), 5, all.scene.min_baseline_m()));
         let frames = sequence.frames.iter().map(|f| f.load()).collect::<Result<Vec<_>>>()?;
-        let mut truths = std::collections::BTreeMap::new();
+        let mut truths = BTreeMap::new();
         let mut rng = ChaCha8Rng::seed_from_u64(7);
         let mut errors: Vec<Vec<(f64, f64)>> = vec![Vec::new(); rows.len()];
         for &(t, s) in &pairs {
             let (tf, sf) = (&frames[t], &frames[s]);
             let truth = relative_pose(&tf.c2w, &sf.c2w);
             let initial = relative_pose(&tf.c2w, &noise.apply(&sf.c2w, true, &mut rng));
-            if let std::collections::btree_map::Entry::Vacant(e) = truths.entry(t) {
+            if let Entry::Vacant(e) = truths.entry(t) {
                 e.insert(sequence.frames[t].ground_truth(tf.image.width, tf.image.height)?);
             }
             let Some(gt) = &truths[&t] else { continue };
