@@ -165,16 +165,17 @@ fn a_target_s_proposals_are_brought_to_one_scale() {
     assert!(r.sources.iter().all(|s| s.t_ts == s.t_ts_initial));
 }
 
-/// What the test models compute from slot 0's depth `depth` (`w` x `h`): ln d averaged
-/// over 2 x 2 blocks (edge blocks hold fewer pixels), resized back bilinearly.
-fn block_mean_log_upsampled(depth: &[f32], w: usize, h: usize) -> Vec<f32> {
-    let (rw, rh) = (w.div_ceil(2), h.div_ceil(2));
+/// What the test models compute from slot 0's depth `depth` (`w` x `h`) at network
+/// resolution `f`: ln d averaged over f x f blocks (edge blocks hold fewer pixels), resized
+/// back bilinearly.
+fn block_mean_log_upsampled(depth: &[f32], w: usize, h: usize, f: usize) -> Vec<f32> {
+    let (rw, rh) = (w.div_ceil(f), h.div_ceil(f));
     let mut reduced = vec![0f32; rw * rh];
     let mut count = vec![0f32; rw * rh];
     for r in 0..h {
         for c in 0..w {
-            reduced[(r / 2) * rw + c / 2] += depth[r * w + c].ln();
-            count[(r / 2) * rw + c / 2] += 1.0;
+            reduced[(r / f) * rw + c / f] += depth[r * w + c].ln();
+            count[(r / f) * rw + c / f] += 1.0;
         }
     }
     let reduced: Vec<f32> = reduced.iter().zip(&count).map(|(v, n)| v / n).collect();
@@ -198,7 +199,7 @@ fn onnx_fusion_follows_the_tensor_contract() {
         let fused = net.fuse(&image, &[slot0.clone(), slot1]).unwrap();
         // The prediction: the network returns slot 0's reduced ln d - ln s; the Rust side adds
         // ln s back, so D = exp(bilinear(block mean of ln d)) whatever s is.
-        let expected = block_mean_log_upsampled(&depth, w, h);
+        let expected = block_mean_log_upsampled(&depth, w, h, 2);
         for (i, (&got, e)) in fused.depth.data.iter().zip(&expected).enumerate() {
             let want = e.exp();
             assert!((got - want).abs() <= 1e-4 * want, "flip_average {flip_average}, pixel {i}: {got} vs {want}");
@@ -212,6 +213,34 @@ fn onnx_fusion_follows_the_tensor_contract() {
         // Five slots are too many.
         let e = net.fuse(&image, &vec![slot0; 5]).unwrap_err().to_string();
         assert!(e.contains("at most 4"), "{e}");
+    }
+}
+
+/// `downsample` in the options overrides the sidecar's: the network runs on f x f blocks
+/// (1: the image itself, so the test model's answer is slot 0's depth exactly); outside
+/// 1..=8 is a clear error.
+#[test]
+fn onnx_fusion_runs_at_the_resolution_asked_for() {
+    let (w, h) = (37, 23);
+    let image = Grid::filled(w, h, [100u8, 150, 200]);
+    let depth: Vec<f32> = (0..w * h).map(|i| 2f32.powf((i % w) as f32 / 8.0 + (i / w) as f32 / 5.0)).collect();
+    let slot0 = Proposal { depth: Grid::from_vec(w, h, depth.clone()).unwrap(), confidence: Grid::filled(w, h, 1.0) };
+    for f in [1, 3] {
+        let net = OnnxFusion::load(&test_model("fusion_slot0"), &OnnxFusionOptions { downsample: Some(f), ..Default::default() }).unwrap();
+        assert_eq!(net.config().downsample, f);
+        let fused = net.fuse(&image, std::slice::from_ref(&slot0)).unwrap();
+        let expected = block_mean_log_upsampled(&depth, w, h, f);
+        for (i, (&got, e)) in fused.depth.data.iter().zip(&expected).enumerate() {
+            let want = e.exp();
+            assert!((got - want).abs() <= 1e-4 * want, "downsample {f}, pixel {i}: {got} vs {want}");
+        }
+        if f == 1 {
+            assert!(fused.depth.data.iter().zip(&depth).all(|(g, d)| (g - d).abs() <= 1e-4 * d));
+        }
+    }
+    for f in [0, 9] {
+        let e = OnnxFusion::load(&test_model("fusion_slot0"), &OnnxFusionOptions { downsample: Some(f), ..Default::default() }).unwrap_err().to_string();
+        assert!(e.contains(&format!("must be 1..=8, got {f}")), "{e}");
     }
 }
 
@@ -233,7 +262,7 @@ fn onnx_fusion_feeds_ln_s_to_models_that_take_it() {
     let s = flowdepth::fusion::onnx::proposal_scale(&slots).unwrap();
     assert!(s > 2.0, "the test needs s far from 1, got {s}");
     let fused = net.fuse(&image, &slots).unwrap();
-    let expected = block_mean_log_upsampled(&depth, w, h);
+    let expected = block_mean_log_upsampled(&depth, w, h, 2);
     for (i, (&got, e)) in fused.depth.data.iter().zip(&expected).enumerate() {
         let want = s * e.exp();
         assert!((got - want).abs() <= 1e-4 * want, "pixel {i}: {got} vs {want} (s = {s})");

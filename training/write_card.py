@@ -242,8 +242,9 @@ def main():
       "treat the model under the same restriction.\n")
 
     w("## Input contract (binding: `src/fusion/onnx.rs`)\n")
-    w("- Network resolution: the image box-averaged in 2x2 blocks (`downsample` 2; edge blocks hold fewer pixels), "
-      "padded below/right to a multiple of 16 (`pad_multiple`).")
+    w("- Network resolution: the image box-averaged in 2x2 blocks (`downsample` 2, the resolution it was trained at; edge "
+      "blocks hold fewer pixels), padded below/right to a multiple of 16 (`pad_multiple`). flowdepth's `--fusion-downsample N` "
+      "runs it at another; the README's \"Network resolution\" measures accuracy and latency at 1-4 (2 is the best trade).")
     w("- `rgb` 1x3xHxW: R/255, G/255, B/255, padding replicates the edge.")
     w("- `proposals` 1x8xHxW: per slot k, channel 2k = ln(d_k) - ln(s) (the confidence-weighted mean of ln d over the "
       "block's pixels with depth), channel 2k+1 = c_k (the block's mean confidence); 0 where there is no depth and in the padding.")

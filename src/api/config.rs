@@ -44,6 +44,10 @@ pub struct FusionArgs {
     /// (`false`: one run, about half the network's time).
     #[arg(long, env = "FLOWDEPTH_FUSION_FLIP_AVERAGE", default_value_t = true, action = clap::ArgAction::Set)]
     pub fusion_flip_average: bool,
+    /// Network resolution: the image reduced by N in each direction (1 = full resolution;
+    /// default: the model sidecar's `downsample`, the one it was trained at).
+    #[arg(long, env = "FLOWDEPTH_FUSION_DOWNSAMPLE", value_parser = clap::value_parser!(u32).range(1..=8))]
+    pub fusion_downsample: Option<u32>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -83,6 +87,7 @@ impl FusionArgs {
             intra_threads: threads,
             onnxruntime_lib: onnxruntime_lib.map(Path::to_path_buf),
             flip_average: self.fusion_flip_average,
+            downsample: self.fusion_downsample.map(|f| f as usize),
         };
         Ok(Fusions::new(Some(OnnxFusion::load(&self.fusion_model, &options)?)))
     }

@@ -85,6 +85,9 @@ pub struct OnnxFusionOptions {
     /// Run the network also on the mirrored input and average the two (see
     /// [`OnnxFusion`]'s `fuse`).
     pub flip_average: bool,
+    /// Network resolution: the image reduced by this factor in each direction, in place of
+    /// the sidecar's `downsample` (the one the model was trained at).
+    pub downsample: Option<usize>,
 }
 
 /// A loaded fusion network.
@@ -110,7 +113,13 @@ impl OnnxFusion {
             std::io::ErrorKind::NotFound => Error::file(&sidecar, format!("the fusion model {} needs this sidecar config", model.display())),
             _ => Error::file(&sidecar, e),
         })?;
-        let config: FusionModelConfig = serde_json::from_str(&text).map_err(|e| Error::file(&sidecar, format!("invalid fusion sidecar: {e}")))?;
+        let mut config: FusionModelConfig = serde_json::from_str(&text).map_err(|e| Error::file(&sidecar, format!("invalid fusion sidecar: {e}")))?;
+        if let Some(f) = options.downsample {
+            if !(1..=8).contains(&f) {
+                return Err(Error::invalid("fusion downsample", format!("must be 1..=8, got {f}")));
+            }
+            config.downsample = f;
+        }
         if config.slots != SLOTS || !(1..=8).contains(&config.downsample) || config.pad_multiple == 0 || !(config.confidence_tau > 0.0) {
             return Err(Error::file(
                 &sidecar,
