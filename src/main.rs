@@ -164,6 +164,10 @@ enum BenchCommand {
         /// (for choosing between models and settings without looking at the held-out ones).
         #[arg(long, value_enum, default_value_t = bench::fusion::Split::Heldout)]
         split: bench::fusion::Split,
+        /// Built-in flow preset: fast, medium (the one the shipped model was trained on) or
+        /// accurate.
+        #[arg(long, default_value = "medium")]
+        preset: Preset,
         #[command(flatten)]
         fusion: FusionArgs,
     },
@@ -210,9 +214,9 @@ fn main() -> ExitCode {
             bench::geometry::run(threads, runs).map(|report| print!("{report}"))
         }
         Command::Bench { which: BenchCommand::Flow { data, runs } } => bench::flow::run(&data, threads, runs).map(|_| ()),
-        Command::Bench { which: BenchCommand::Fusion { data, step, sources_per_side, split, fusion } } => fusion.fusions(threads, None).and_then(|f| {
-            let settings = bench::fusion::Settings { step: step.max(1), sources_per_side, split };
-            bench::fusion::run(&data, &BuiltinFlow::new(Preset::Medium), f.network(), &settings).map(|report| print!("{report}"))
+        Command::Bench { which: BenchCommand::Fusion { data, step, sources_per_side, split, preset, fusion } } => fusion.fusions(threads, None).and_then(|f| {
+            let settings = bench::fusion::Settings { step: step.max(1), sources_per_side, split, preset };
+            bench::fusion::run(&data, f.network(), &settings).map(|report| print!("{report}"))
         }),
         Command::Bench { which: BenchCommand::Pipeline { runs, fusion } } => fusion.fusions(threads, None).and_then(|f| {
             bench::pipeline::run(&BuiltinFlow::new(Preset::Medium), &f, runs.max(1)).map(|report| print!("{report}"))

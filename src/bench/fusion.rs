@@ -1,6 +1,6 @@
 //! `flowdepth bench fusion`: the paper's ablation on held-out real frames (7-Scenes
 //! redkitchen 200-299 and ICL-NUIM 150-210, never trained on). Every row fuses the
-//! proposals of the same targets, computed with the built-in flow from source poses
+//! proposals of the same targets, computed with the built-in flow (medium preset unless `--preset`) from source poses
 //! perturbed by exactly 1 deg and 5 cm (seeded), and is scored with the paper's metrics,
 //! metric and median-scaled (indoor cap 10 m):
 //!
@@ -36,6 +36,7 @@ use crate::error::Result;
 use crate::eval::datasets::{Sequence, icl_nuim, seven_scenes};
 use crate::eval::fusion_data::{PoseNoise, estimate_one, perturb_frames};
 use crate::eval::metrics::{EvalSettings, Report, image_report, mean_report};
+use crate::flow::builtin::{BuiltinFlow, Preset};
 use crate::flow::{FlowEstimator, FlowProvider, PosePrior};
 use crate::fusion::classical::ClassicalFusion;
 use crate::fusion::onnx::OnnxFusion;
@@ -121,6 +122,8 @@ pub struct Settings {
     /// The pipeline's `sources_per_side`.
     pub sources_per_side: usize,
     pub split: Split,
+    /// Built-in flow preset of the proposals.
+    pub preset: Preset,
 }
 
 /// The pose noise on every source: exactly 1 deg and 5 cm.
@@ -227,8 +230,9 @@ fn evaluate(sequence: &Sequence, first: usize, settings: &Settings, flow: &dyn F
 }
 
 /// Runs the ablation on both sets of the split and returns the printed report.
-pub fn run(data_root: &Path, flow: &dyn FlowEstimator, network: Option<&OnnxFusion>, settings: &Settings) -> Result<String> {
+pub fn run(data_root: &Path, network: Option<&OnnxFusion>, settings: &Settings) -> Result<String> {
     let mut out = String::new();
+    let flow = BuiltinFlow::new(settings.preset);
     let kitchen = data_root.join("seven_scenes/redkitchen");
     if !kitchen.is_dir() {
         return Ok(format!("fusion benchmark data not found under {}: skipped\n", data_root.display()));
@@ -247,12 +251,15 @@ pub fn run(data_root: &Path, flow: &dyn FlowEstimator, network: Option<&OnnxFusi
         ],
     };
     let step = settings.step;
-    let per_side = if settings.sources_per_side == 1 { String::new() } else { format!("; {} sources per side", settings.sources_per_side) };
+    let mut per_side = if settings.sources_per_side == 1 { String::new() } else { format!("; {} sources per side", settings.sources_per_side) };
+    if settings.preset != Preset::Medium {
+        let _ = write!(per_side, "; built-in flow preset {}", settings.preset.name());
+    }
     if network.is_none() {
         let _ = writeln!(out, "(no fusion model loaded: network rows left out)\n");
     }
     for (name, sequence, first) in &sets {
-        let s = evaluate(sequence, *first, settings, flow, network, 11)?;
+        let s = evaluate(sequence, *first, settings, &flow, network, 11)?;
         let _ = writeln!(out, "## {name} (every {step}th frame a target; source poses perturbed by 1 deg / 5 cm; refinement with a 1 deg rotation prior unless said{per_side})\n");
         let _ = writeln!(out, "| row | images | abs_rel | sq_rel | rmse | rmse_log | a1 | abs_rel (med.) | rmse (med.) | a1 (med.) | dense |");
         let _ = writeln!(out, "|---|---|---|---|---|---|---|---|---|---|---|");
