@@ -1,8 +1,9 @@
 //! `flowdepth bench fusion`: the paper's ablation on held-out real frames (7-Scenes
 //! redkitchen 200-299 and ICL-NUIM 150-210, never trained on). Every row fuses the
-//! proposals of the same targets, computed with the built-in flow (medium preset unless `--preset`) from source poses
-//! perturbed by exactly 1 deg and 5 cm (seeded), and is scored with the paper's metrics,
-//! metric and median-scaled (indoor cap 10 m):
+//! proposals of the same targets, computed with the built-in flow (the medium preset
+//! unless `--preset` says otherwise) from source poses perturbed by exactly 1 deg and 5 cm
+//! (seeded), and is scored with the paper's metrics, metric and median-scaled (indoor cap
+//! 10 m):
 //!
 //! - best single proposal: per target the proposal with the most confident pixels, scored
 //!   on its pixels with confidence >= 0.5 only (with their coverage);
@@ -251,16 +252,17 @@ pub fn run(data_root: &Path, network: Option<&OnnxFusion>, settings: &Settings) 
         ],
     };
     let step = settings.step;
-    let mut per_side = if settings.sources_per_side == 1 { String::new() } else { format!("; {} sources per side", settings.sources_per_side) };
+    // What differs from the defaults, for the headings.
+    let mut changed = if settings.sources_per_side == 1 { String::new() } else { format!("; {} sources per side", settings.sources_per_side) };
     if settings.preset != Preset::Medium {
-        let _ = write!(per_side, "; built-in flow preset {}", settings.preset.name());
+        let _ = write!(changed, "; built-in flow preset {}", settings.preset.name());
     }
     if network.is_none() {
         let _ = writeln!(out, "(no fusion model loaded: network rows left out)\n");
     }
     for (name, sequence, first) in &sets {
         let s = evaluate(sequence, *first, settings, &flow, network, 11)?;
-        let _ = writeln!(out, "## {name} (every {step}th frame a target; source poses perturbed by 1 deg / 5 cm; refinement with a 1 deg rotation prior unless said{per_side})\n");
+        let _ = writeln!(out, "## {name} (every {step}th frame a target; source poses perturbed by 1 deg / 5 cm; refinement with a 1 deg rotation prior unless said{changed})\n");
         let _ = writeln!(out, "| row | images | abs_rel | sq_rel | rmse | rmse_log | a1 | abs_rel (med.) | rmse (med.) | a1 (med.) | dense |");
         let _ = writeln!(out, "|---|---|---|---|---|---|---|---|---|---|---|");
         for (i, row) in ROWS.iter().enumerate() {
