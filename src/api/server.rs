@@ -302,6 +302,7 @@ pub fn serve(args: ServeArgs, threads: usize) -> Result<()> {
     }
     if let Some(n) = fusions.network() {
         models.push(n.model_path().display().to_string());
+        tracing::info!(model = %n.model_path().display(), downsample = n.config().downsample, flip_average = args.fusion.fusion_flip_average, "fusion network loaded");
     }
     let engine = Engine::new(default_flow, args.flow.backend, args.flow.flow_preset, fusions, limits, models);
     let config = ServerConfig {
