@@ -10,7 +10,7 @@ use crate::error::Error;
 use crate::flow::FlowEstimator;
 use crate::flow::builtin::{BuiltinFlow, Preset};
 use crate::flow::onnx::{OnnxFlow, OnnxFlowOptions};
-use crate::fusion::onnx::{OnnxFusion, OnnxFusionOptions};
+use crate::fusion::onnx::{DOWNSAMPLES, OnnxFusion, OnnxFusionOptions};
 use crate::fusion::{FusionMode, Fusions};
 
 /// Which optical flow runs, and how.
@@ -46,7 +46,7 @@ pub struct FusionArgs {
     pub fusion_flip_average: bool,
     /// Network resolution: the image reduced by N in each direction (1 = full resolution;
     /// default: the model sidecar's `downsample`, the one it was trained at).
-    #[arg(long, env = "FLOWDEPTH_FUSION_DOWNSAMPLE", value_parser = clap::value_parser!(u32).range(1..=8))]
+    #[arg(long, env = "FLOWDEPTH_FUSION_DOWNSAMPLE", value_parser = clap::value_parser!(u32).range(*DOWNSAMPLES.start() as i64..=*DOWNSAMPLES.end() as i64))]
     pub fusion_downsample: Option<u32>,
 }
 

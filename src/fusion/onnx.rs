@@ -74,6 +74,9 @@ pub struct FusionOutputs {
     pub log_scale: String,
 }
 
+/// The network resolutions flowdepth runs: the image reduced by 1 to 8 in each direction.
+pub const DOWNSAMPLES: std::ops::RangeInclusive<usize> = 1..=8;
+
 /// How many sessions and threads the network gets.
 #[derive(Debug, Clone, Default)]
 pub struct OnnxFusionOptions {
@@ -115,15 +118,15 @@ impl OnnxFusion {
         })?;
         let mut config: FusionModelConfig = serde_json::from_str(&text).map_err(|e| Error::file(&sidecar, format!("invalid fusion sidecar: {e}")))?;
         if let Some(f) = options.downsample {
-            if !(1..=8).contains(&f) {
-                return Err(Error::invalid("fusion downsample", format!("must be 1..=8, got {f}")));
+            if !DOWNSAMPLES.contains(&f) {
+                return Err(Error::invalid("fusion downsample", format!("must be {DOWNSAMPLES:?}, got {f}")));
             }
             config.downsample = f;
         }
-        if config.slots != SLOTS || !(1..=8).contains(&config.downsample) || config.pad_multiple == 0 || !(config.confidence_tau > 0.0) {
+        if config.slots != SLOTS || !DOWNSAMPLES.contains(&config.downsample) || config.pad_multiple == 0 || !(config.confidence_tau > 0.0) {
             return Err(Error::file(
                 &sidecar,
-                format!("unsupported fusion model: slots must be {SLOTS}, downsample 1..=8, pad_multiple >= 1, confidence_tau > 0"),
+                format!("unsupported fusion model: slots must be {SLOTS}, downsample {DOWNSAMPLES:?}, pad_multiple >= 1, confidence_tau > 0"),
             ));
         }
         let sessions = open_sessions(model, "fusion model", options.sessions, options.intra_threads, options.onnxruntime_lib.as_deref())?;
