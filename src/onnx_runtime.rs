@@ -207,7 +207,10 @@ fn same_file(a: &Path, b: &Path) -> bool {
 
 /// Opens `count` sessions of the ONNX model at `model` (`what` names it in errors, e.g.
 /// "ONNX flow model"), initialising the runtime first ([`init`] with `lib`);
-/// `intra_threads` 0 lets ONNX Runtime choose.
+/// `intra_threads` 0 lets ONNX Runtime choose. The sessions' pool threads sleep when a run
+/// ends instead of spinning for the next one: spinning takes the cores from the stages that
+/// follow (the built-in flow and the refinement run on rayon), and `bench pipeline` measured
+/// the flow of the next target 25% slower with it.
 pub fn open_sessions(model: &Path, what: &str, count: usize, intra_threads: usize, lib: Option<&Path>) -> Result<Vec<Session>> {
     let runtime = init(lib)?;
     let bytes = std::fs::read(model).map_err(|e| match e.kind() {
@@ -221,6 +224,7 @@ pub fn open_sessions(model: &Path, what: &str, count: usize, intra_threads: usiz
             if intra_threads > 0 {
                 builder = builder.with_intra_threads(intra_threads).map_err(|e| ort_err(&e))?;
             }
+            builder = builder.with_intra_op_spinning(false).map_err(|e| ort_err(&e))?;
             builder.commit_from_memory(&bytes).map_err(|e| ort_err(&e))
         })
         .collect()

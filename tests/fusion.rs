@@ -182,13 +182,14 @@ fn block_mean_log_upsampled(depth: &[f32], w: usize, h: usize, f: usize) -> Vec<
     flowdepth::grid::resize_bilinear(&reduced, rw, rh, w, h)
 }
 
-/// With and without the mirror-image average: the test model's answer (slot 0's reduced
-/// ln d) must come back in the input's orientation either way (a mirror left undone would
+/// With and without the mirror-image average (after the first run with one thread, at the
+/// same time in a second session with two): the test model's answer (slot 0's reduced ln d)
+/// must come back in the input's orientation either way (a mirror left undone would
 /// reverse the columns of this depth ramp).
 #[test]
 fn onnx_fusion_follows_the_tensor_contract() {
-    for flip_average in [false, true] {
-        let net = OnnxFusion::load(&test_model("fusion_slot0"), &OnnxFusionOptions { flip_average, ..Default::default() }).unwrap();
+    for (flip_average, intra_threads) in [(false, 0), (true, 1), (true, 2)] {
+        let net = OnnxFusion::load(&test_model("fusion_slot0"), &OnnxFusionOptions { flip_average, intra_threads, ..Default::default() }).unwrap();
         // Odd size: reduction with partial edge blocks, padding to a multiple of 8, cropping.
         let (w, h) = (37, 23);
         let image = Grid::filled(w, h, [100u8, 150, 200]);
@@ -202,7 +203,7 @@ fn onnx_fusion_follows_the_tensor_contract() {
         let expected = block_mean_log_upsampled(&depth, w, h, 2);
         for (i, (&got, e)) in fused.depth.data.iter().zip(&expected).enumerate() {
             let want = e.exp();
-            assert!((got - want).abs() <= 1e-4 * want, "flip_average {flip_average}, pixel {i}: {got} vs {want}");
+            assert!((got - want).abs() <= 1e-4 * want, "flip_average {flip_average}, {intra_threads} threads, pixel {i}: {got} vs {want}");
         }
         // Confidence 1 - exp(-tau / b) with b = 0.05, tau = 0.1.
         let c = 1.0 - (-0.1f32 / 0.05).exp();

@@ -86,7 +86,9 @@ pub struct OnnxFusionOptions {
     pub intra_threads: usize,
     pub onnxruntime_lib: Option<PathBuf>,
     /// Run the network also on the mirrored input and average the two (see
-    /// [`OnnxFusion`]'s `fuse`).
+    /// [`OnnxFusion`]'s `fuse`). With 2 or more `intra_threads` the two runs go at once,
+    /// each in its own session with half the threads (twice the sessions): a convolution
+    /// network uses one thread better than it splits across two.
     pub flip_average: bool,
     /// Network resolution: the image reduced by this factor in each direction, in place of
     /// the sidecar's `downsample` (the one the model was trained at).
@@ -98,7 +100,17 @@ pub struct OnnxFusion {
     model: PathBuf,
     config: FusionModelConfig,
     pool: SessionPool,
-    flip_average: bool,
+    flip: Flip,
+}
+
+/// Whether and how the mirrored input is run too.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Flip {
+    Off,
+    /// After the first run, in the same session.
+    After,
+    /// At the same time as the first run, in a second session.
+    Concurrent,
 }
 
 impl std::fmt::Debug for OnnxFusion {
@@ -129,9 +141,14 @@ impl OnnxFusion {
                 format!("unsupported fusion model: slots must be {SLOTS}, downsample {DOWNSAMPLES:?}, pad_multiple >= 1, confidence_tau > 0"),
             ));
         }
-        let sessions = open_sessions(model, "fusion model", options.sessions, options.intra_threads, options.onnxruntime_lib.as_deref())?;
+        let (flip, sessions, threads) = match (options.flip_average, options.intra_threads) {
+            (false, threads) => (Flip::Off, options.sessions.max(1), threads),
+            (true, 0 | 1) => (Flip::After, options.sessions.max(1), options.intra_threads),
+            (true, threads) => (Flip::Concurrent, 2 * options.sessions.max(1), threads / 2),
+        };
+        let sessions = open_sessions(model, "fusion model", sessions, threads, options.onnxruntime_lib.as_deref())?;
         check_model(&sessions[0], &config).map_err(|m| Error::file(model, format!("fusion model does not match its sidecar: {m}")))?;
-        Ok(OnnxFusion { model: model.to_path_buf(), config, pool: SessionPool::new(sessions), flip_average: options.flip_average })
+        Ok(OnnxFusion { model: model.to_path_buf(), config, pool: SessionPool::new(sessions), flip })
     }
 
     pub fn model_path(&self) -> &Path {
@@ -326,11 +343,18 @@ impl Fusion for OnnxFusion {
         }
         let l = Layout::new(w, h, &self.config);
         let inputs = self.reduced(target, slots, &l);
-        let (mut log_depth, mut log_scale) = self.run(&inputs, &l, false)?;
-        if self.flip_average {
-            // The network was trained on mirrored inputs too; the mean of its two answers
-            // (log-depth, and the Laplace scale b) is the estimate.
-            let (mirror_depth, mirror_scale) = self.run(&inputs, &l, true)?;
+        // The network was trained on mirrored inputs too; with `flip`, the mean of its two
+        // answers (log-depth, and the Laplace scale b) is the estimate. Each run holds a
+        // session only while it runs, so concurrent fusions cannot deadlock on the pool.
+        let ((mut log_depth, mut log_scale), mirror) = match self.flip {
+            Flip::Off => (self.run(&inputs, &l, false)?, None),
+            Flip::After => (self.run(&inputs, &l, false)?, Some(self.run(&inputs, &l, true)?)),
+            Flip::Concurrent => {
+                let (first, mirror) = rayon::join(|| self.run(&inputs, &l, false), || self.run(&inputs, &l, true));
+                (first?, Some(mirror?))
+            }
+        };
+        if let Some((mirror_depth, mirror_scale)) = mirror {
             log_depth.iter_mut().zip(&mirror_depth).for_each(|(a, b)| *a = 0.5 * (*a + b));
             log_scale.iter_mut().zip(&mirror_scale).for_each(|(a, b)| *a = (0.5 * (a.clamp(-30.0, 30.0).exp() + b.clamp(-30.0, 30.0).exp())).ln());
         }
