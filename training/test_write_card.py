@@ -25,9 +25,10 @@ BENCH_FUSION = "\n".join([
     row("network, no pose refinement", 0.20, 0.18),
     row("network + refinement", 0.09, 0.075),
     row("network + refinement + external (simulated)", 0.088, 0.077),
-    "| decile | 1 | 2 | 3 |",
-    "|---|---|---|---|",
-    "| abs_rel | 0.2 | 0.1 | 0.11 |",
+    "| decile | 1 | 2 | 3 | 4 | 5 | 6 | 7 | 8 | 9 | 10 |",
+    "|---|---|---|---|---|---|---|---|---|---|---|",
+    "| abs_rel | 0.2 | 0.1 | 0.11 | 0.09 | 0.08 | 0.07 | 0.06 | 0.05 | 0.04 | 0.03 |",
+    "| abs_rel (med.) | 0.3 | 0.2 | 0.1 | 0.2 | 0.1 | 0.2 | 0.1 | 0.2 | 0.1 | 0.2 |",
 ])
 BENCH_PIPELINE = "\n".join([
     "$ flowdepth --threads 2 bench pipeline",
@@ -42,12 +43,17 @@ def test_parse_and_acceptance():
     bench = W.parse_bench_fusion(BENCH_FUSION)
     seven = bench["7-Scenes redkitchen 200-299"]
     assert seven["rows"]["best single proposal (conf >= 0.5 px only)"]["dense"] == "no"
-    assert seven["deciles"] == [0.2, 0.1, 0.11]
+    # The metric deciles count; the median-scaled row is neither they nor an ablation row.
+    assert seven["deciles"] == [0.2, 0.1, 0.11, 0.09, 0.08, 0.07, 0.06, 0.05, 0.04, 0.03]
+    assert sorted(seven["rows"]) == sorted(["best single proposal (conf >= 0.5 px only)", "classical fusion", "network, no pose refinement",
+                                            "network + refinement", "network + refinement + external (simulated)"])
     rows = {item: result for _, item, _, result in W.acceptance(bench, BENCH_PIPELINE)}
     assert rows["network + refinement abs_rel, median-scaled <= 0.076"] == "pass"
     assert rows["external proposal lowers abs_rel (median-scaled)"] == "FAIL"
     assert rows["external proposal lowers abs_rel (metric)"] == "pass"
     assert rows["abs_rel falls over confidence deciles, <= 1 inversion"] == "pass"
+    assert seven["deciles_med"] == [0.3, 0.2, 0.1, 0.2, 0.1, 0.2, 0.1, 0.2, 0.1, 0.2]
+    assert rows["median-scaled abs_rel falls over confidence deciles, <= 1 inversion (reported)"] == "FAIL"
     assert rows["end-to-end median at 376x1241 <= 250 ms (2 threads)"] == "FAIL"
     assert rows["end-to-end median at 480x640 <= 150 ms (2 threads)"] == "pass"
 

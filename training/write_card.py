@@ -27,15 +27,16 @@ def fmt(x, digits=4):
 
 
 def parse_bench_fusion(text):
-    """{dataset: {"rows": {label: {"abs_rel", "abs_rel_med", "dense"}}, "deciles": [...]}} from the
-    markdown `flowdepth bench fusion` prints."""
+    """{dataset: {"rows": {label: {"abs_rel", "abs_rel_med", "dense"}}, "deciles": [...],
+    "deciles_med": [...] or None}} from the markdown `flowdepth bench fusion` prints."""
     out, current = {}, None
     for line in text.splitlines():
         if line.startswith("## "):
-            current = out.setdefault(line[3:].split(" (")[0], {"rows": {}, "deciles": None})
-        elif current is not None and line.startswith("| abs_rel |"):
-            current["deciles"] = [float(x) for x in line.strip("| \n").split("|")[1:]]
-        elif current is not None and line.startswith("| ") and not line.startswith(("| row", "| decile")):
+            current = out.setdefault(line[3:].split(" (")[0], {"rows": {}, "deciles": None, "deciles_med": None})
+        elif current is not None and line.startswith(("| abs_rel |", "| abs_rel (med.) |")):
+            key = "deciles" if line.startswith("| abs_rel |") else "deciles_med"
+            current[key] = [float(x) for x in line.strip("| \n").split("|")[1:]]
+        elif current is not None and line.startswith("| ") and not line.startswith(("| row", "| decile", "| abs_rel")):
             cells = [c.strip() for c in line.strip().strip("|").split("|")]
             if len(cells) == 11:
                 label = cells[0].split(", coverage")[0]
@@ -73,6 +74,10 @@ def acceptance(bench, pipeline_text):
         if d["deciles"]:
             n = inversions(d["deciles"])
             rows.append((name, f"abs_rel falls over confidence deciles, <= 1 inversion{tag}", f"{n} inversion(s)", ok(n <= 1)))
+        if d["deciles_med"]:
+            # Reported beside the item: the same with each image median-scaled first.
+            n = inversions(d["deciles_med"])
+            rows.append((name, "median-scaled abs_rel falls over confidence deciles, <= 1 inversion (reported)", f"{n} inversion(s)", ok(n <= 1)))
     for line in (pipeline_text or "").splitlines():
         cells = [c.strip() for c in line.strip().strip("|").split("|")]
         if len(cells) == 6 and cells[0] in ("376x1241", "480x640"):

@@ -23,7 +23,9 @@
 //! Refinement, unless said, is the posterior with a rotation prior of standard deviation
 //! 1 deg, the noise the bench applies (see [`crate::refine`]).
 //!
-//! Also the mean abs_rel of the network's pixels by decile of its fused confidence.
+//! Also the mean abs_rel of the network's pixels by decile of its fused confidence, metric
+//! and with each image median-scaled first (the part of the error the confidence ranks
+//! within an image, without the image's global scale error).
 
 use std::collections::HashMap;
 use std::fmt::Write as _;
@@ -147,8 +149,9 @@ struct Scores {
     rows: Vec<Vec<Report>>,
     coverage: Vec<f64>,
     dense: Vec<bool>,
-    /// Per decile of fused confidence (network + refinement): (sum of abs_rel, pixels).
-    deciles: Vec<(f64, usize)>,
+    /// Per decile of fused confidence (network + refinement): (sum of abs_rel, sum of
+    /// median-scaled abs_rel, pixels).
+    deciles: Vec<(f64, f64, usize)>,
 }
 
 fn masked(p: &Proposal, threshold: f32) -> ScalarMap {
@@ -164,8 +167,9 @@ fn evaluate(sequence: &Sequence, first: usize, settings: &Settings, flow: &dyn F
     let none = Fusions::new(None);
     let classical = ClassicalFusion::default();
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut scores = Scores { rows: vec![Vec::new(); ROWS.len()], coverage: Vec::new(), dense: vec![true; ROWS.len()], deciles: vec![(0.0, 0); 10] };
-    let mut all_conf: Vec<(f32, f32)> = Vec::new();
+    let mut scores = Scores { rows: vec![Vec::new(); ROWS.len()], coverage: Vec::new(), dense: vec![true; ROWS.len()], deciles: vec![(0.0, 0.0, 0); 10] };
+    // (confidence, abs_rel, median-scaled abs_rel) of every scored pixel.
+    let mut all_conf: Vec<(f32, f32, f32)> = Vec::new();
     for t in (first..frames.len()).step_by(settings.step) {
         let noisy = perturb_frames(&frames, t, &noise, true, &mut rng);
         let Some(gt) = sequence.frames[t].ground_truth(frames[t].image.width, frames[t].image.height)? else { continue };
@@ -191,9 +195,10 @@ fn evaluate(sequence: &Sequence, first: usize, settings: &Settings, flow: &dyn F
         match network {
             Some(net) => {
                 let with_refine = net.fuse(image, &slots)?;
+                let scale = image_report(&with_refine.depth, &gt, &metrics)?.and_then(|r| r.median_scaled.scale).unwrap_or(1.0) as f32;
                 for (p, (&d, &g)) in with_refine.confidence.data.iter().zip(with_refine.depth.data.iter().zip(&gt.data)) {
                     if g > 0.0 && (g as f64) < metrics.max_depth && d > 0.0 {
-                        all_conf.push((*p, (d - g).abs() / g));
+                        all_conf.push((*p, (d - g).abs() / g, (scale * d - g).abs() / g));
                     }
                 }
                 // Through the pipeline, which decides which extra sources give way to it.
@@ -225,7 +230,7 @@ fn evaluate(sequence: &Sequence, first: usize, settings: &Settings, flow: &dyn F
     all_conf.sort_by(|a, b| a.0.total_cmp(&b.0));
     let n = all_conf.len();
     for (k, chunk) in all_conf.chunks(n.div_ceil(10).max(1)).enumerate() {
-        scores.deciles[k.min(9)] = (chunk.iter().map(|c| c.1 as f64).sum(), chunk.len());
+        scores.deciles[k.min(9)] = (chunk.iter().map(|c| c.1 as f64).sum(), chunk.iter().map(|c| c.2 as f64).sum(), chunk.len());
     }
     Ok(scores)
 }
@@ -277,9 +282,16 @@ pub fn run(data_root: &Path, network: Option<&OnnxFusion>, settings: &Settings) 
             );
         }
         if network.is_some() {
-            let _ = writeln!(out, "\nNetwork + refinement, mean abs_rel by decile of fused confidence (low to high):\n");
-            let cells: Vec<String> = s.deciles.iter().map(|(sum, n)| format!("{:.4}", sum / (*n).max(1) as f64)).collect();
-            let _ = writeln!(out, "| decile | {} |\n|---|{}\n| abs_rel | {} |\n", (1..=10).map(|k| k.to_string()).collect::<Vec<_>>().join(" | "), "---|".repeat(10), cells.join(" | "));
+            let _ = writeln!(out, "\nNetwork + refinement, mean abs_rel by decile of fused confidence (low to high; `(med.)`: each image multiplied by median(gt) / median(pred) first):\n");
+            let cells = |sum: fn(&(f64, f64, usize)) -> f64| s.deciles.iter().map(|d| format!("{:.4}", sum(d) / d.2.max(1) as f64)).collect::<Vec<_>>().join(" | ");
+            let _ = writeln!(
+                out,
+                "| decile | {} |\n|---|{}\n| abs_rel | {} |\n| abs_rel (med.) | {} |\n",
+                (1..=10).map(|k| k.to_string()).collect::<Vec<_>>().join(" | "),
+                "---|".repeat(10),
+                cells(|d| d.0),
+                cells(|d| d.1)
+            );
         }
         out.push('\n');
     }
