@@ -87,8 +87,8 @@ pub struct OnnxFusionOptions {
     pub onnxruntime_lib: Option<PathBuf>,
     /// Run the network also on the mirrored input and average the two (see
     /// [`OnnxFusion`]'s `fuse`). With 2 or more `intra_threads` the two runs go at once,
-    /// each in its own session with half the threads (twice the sessions): a convolution
-    /// network uses one thread better than it splits across two.
+    /// each in its own session with half the threads, rounded down (twice the sessions): a
+    /// convolution network uses one thread better than it splits across two.
     pub flip_average: bool,
     /// Network resolution: the image reduced by this factor in each direction, in place of
     /// the sidecar's `downsample` (the one the model was trained at).
