@@ -219,22 +219,28 @@ impl Layout {
 
 /// Box average of `f` x `f` blocks (edge blocks hold fewer pixels) of `value(i)` weighted
 /// by `weight(i)`, i the pixel's row-major index; a block without weight gets 0. Returns
-/// (value, mean weight). Parallel over rows of blocks.
+/// (value, mean weight). Parallel over rows of blocks; within a block the pixels are summed
+/// row by row, left to right.
 fn reduce(l: &Layout, f: usize, value: impl Fn(usize) -> f32 + Sync, weight: impl Fn(usize) -> f32 + Sync) -> (Vec<f32>, Vec<f32>) {
     let mut v = vec![0f32; l.rw * l.rh];
     let mut mean_weight = vec![0f32; l.rw * l.rh];
     v.par_chunks_mut(l.rw).zip(mean_weight.par_chunks_mut(l.rw)).enumerate().for_each(|(by, (v, mean_weight))| {
         let rows = by * f..((by + 1) * f).min(l.h);
-        for (bx, (v, mean_weight)) in v.iter_mut().zip(mean_weight).enumerate() {
-            let cols = bx * f..((bx + 1) * f).min(l.w);
-            let (mut sum, mut wsum) = (0f32, 0f32);
-            for i in rows.clone().flat_map(|r| cols.clone().map(move |c| r * l.w + c)) {
-                let w = weight(i);
-                sum += w * value(i);
-                wsum += w;
+        // One image row at a time into every block of this row of blocks.
+        let (mut sum, mut wsum) = (vec![0f32; l.rw], vec![0f32; l.rw]);
+        for r in rows.clone() {
+            for (bx, (sum, wsum)) in sum.iter_mut().zip(&mut wsum).enumerate() {
+                for i in r * l.w + bx * f..r * l.w + ((bx + 1) * f).min(l.w) {
+                    let w = weight(i);
+                    *sum += w * value(i);
+                    *wsum += w;
+                }
             }
-            *v = if wsum > 0.0 { sum / wsum } else { 0.0 };
-            *mean_weight = wsum / (rows.len() * cols.len()) as f32;
+        }
+        for (bx, ((v, mean_weight), (sum, wsum))) in v.iter_mut().zip(mean_weight).zip(sum.iter().zip(&wsum)).enumerate() {
+            let pixels = rows.len() * (((bx + 1) * f).min(l.w) - bx * f);
+            *v = if *wsum > 0.0 { sum / wsum } else { 0.0 };
+            *mean_weight = wsum / pixels as f32;
         }
     });
     (v, mean_weight)
@@ -279,8 +285,11 @@ impl OnnxFusion {
     /// The inputs at network resolution, before padding.
     fn reduced(&self, target: &RgbImage, slots: &[Proposal], l: &Layout) -> Reduced {
         let f = self.config.downsample;
-        let rgb = (0..3).map(|ch| reduce(l, f, |i| target.data[i][ch] as f32 / 255.0, |_| 1.0).0).collect();
-        let s = proposal_scale(slots).unwrap_or(1.0);
+        // The scale (a sequential selection) beside the parallel RGB reduction.
+        let (rgb, s) = rayon::join(
+            || (0..3).map(|ch| reduce(l, f, |i| target.data[i][ch] as f32 / 255.0, |_| 1.0).0).collect(),
+            || proposal_scale(slots).unwrap_or(1.0),
+        );
         let ln_s = s.ln();
         let mut proposals = Vec::with_capacity(2 * SLOTS);
         for k in 0..SLOTS {
