@@ -26,6 +26,10 @@ def fmt(x, digits=4):
     return "n/a" if x is None else f"{x:.{digits}f}"
 
 
+# The decile rows of `bench fusion`: metric (the acceptance item) and median-scaled per image.
+DECILE_ROWS = {"| abs_rel |": "deciles", "| abs_rel (med.) |": "deciles_med"}
+
+
 def parse_bench_fusion(text):
     """{dataset: {"rows": {label: {"abs_rel", "abs_rel_med", "dense"}}, "deciles": [...],
     "deciles_med": [...] or None}} from the markdown `flowdepth bench fusion` prints."""
@@ -33,10 +37,10 @@ def parse_bench_fusion(text):
     for line in text.splitlines():
         if line.startswith("## "):
             current = out.setdefault(line[3:].split(" (")[0], {"rows": {}, "deciles": None, "deciles_med": None})
-        elif current is not None and line.startswith(("| abs_rel |", "| abs_rel (med.) |")):
-            key = "deciles" if line.startswith("| abs_rel |") else "deciles_med"
+        elif current is not None and line.startswith(tuple(DECILE_ROWS)):
+            key = next(k for prefix, k in DECILE_ROWS.items() if line.startswith(prefix))
             current[key] = [float(x) for x in line.strip("| \n").split("|")[1:]]
-        elif current is not None and line.startswith("| ") and not line.startswith(("| row", "| decile", "| abs_rel")):
+        elif current is not None and line.startswith("| ") and not line.startswith(("| row", "| decile", *DECILE_ROWS)):
             cells = [c.strip() for c in line.strip().strip("|").split("|")]
             if len(cells) == 11:
                 label = cells[0].split(", coverage")[0]
@@ -71,13 +75,11 @@ def acceptance(bench, pipeline_text):
             rows.append((name, f"external proposal lowers abs_rel ({label}){tag}", f"{net[key]:.4f} -> {ext[key]:.4f}", ok(ext[key] < net[key])))
         dense = all(v["dense"] == "yes" for k, v in r.items() if not k.startswith("best single"))
         rows.append((name, f"every fused output dense{tag}", "yes" if dense else "no", ok(dense)))
-        if d["deciles"]:
-            n = inversions(d["deciles"])
-            rows.append((name, f"abs_rel falls over confidence deciles, <= 1 inversion{tag}", f"{n} inversion(s)", ok(n <= 1)))
-        if d["deciles_med"]:
-            # Reported beside the item: the same with each image median-scaled first.
-            n = inversions(d["deciles_med"])
-            rows.append((name, "median-scaled abs_rel falls over confidence deciles, <= 1 inversion (reported)", f"{n} inversion(s)", ok(n <= 1)))
+        # The metric deciles are the item; the median-scaled ones are reported beside it.
+        for key, label, suffix in (("deciles", "abs_rel", tag), ("deciles_med", "median-scaled abs_rel", " (reported)")):
+            if d[key]:
+                n = inversions(d[key])
+                rows.append((name, f"{label} falls over confidence deciles, <= 1 inversion{suffix}", f"{n} inversion(s)", ok(n <= 1)))
     for line in (pipeline_text or "").splitlines():
         cells = [c.strip() for c in line.strip().strip("|").split("|")]
         if len(cells) == 6 and cells[0] in ("376x1241", "480x640"):
