@@ -12,7 +12,8 @@
 //!                            draws of the pose noise)
 //! <id>/gt.npy                float32 H x W ground-truth depth, metres (0 = unknown)
 //! <id>/slots.npy             float32 4 x 2 x H x W: per slot (depth, confidence); empty = 0
-//! <id>/meta.json             sources, baselines, pose noise, refinement
+//! <id>/meta.json             sources (baseline_m from the perturbed poses the pipeline saw,
+//!                            baseline_exact_m from the exact ones), pose noise, refinement
 //! ```
 
 use std::collections::BTreeMap;
@@ -188,6 +189,7 @@ fn export_sequence(out: &Path, id: &str, label: &str, sequence: &Sequence, targe
             "source": label, "frame": frame.name, "pose_noise": settings.noise, "pose_noise_at_max": at_max, "refine_options": settings.refine,
             "sources": result.sources.iter().map(|s| serde_json::json!({
                 "frame": frames[s.index].name, "baseline_m": s.baseline_m,
+                "baseline_exact_m": (centre(&frames[s.index].c2w) - centre(&frame.c2w)).norm(),
                 "objective_before": s.refinement.map(|r| r.objective_before), "objective_after": s.refinement.map(|r| r.objective_after),
             })).collect::<Vec<_>>(),
         });
