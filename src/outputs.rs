@@ -39,6 +39,9 @@ pub struct TargetSummary {
     pub fusion: FusionMode,
     /// Fraction of pixels with depth after fusion.
     pub coverage: f64,
+    /// The factor the fused depth was multiplied by to take the poses' scale
+    /// (`options.scale_from: poses`); null when the fusion's own scale stands.
+    pub scale_factor: Option<f64>,
     pub files: TargetFiles,
     pub sources: Vec<SourceSummary>,
     pub timings: Timings,
@@ -112,6 +115,7 @@ pub fn target_summary(r: &TargetResult, name_of: impl Fn(usize) -> String, outpu
         sigma: r.sigma,
         fusion: r.fusion,
         coverage: covered as f64 / r.depth.len().max(1) as f64,
+        scale_factor: r.scale_factor,
         sources: r
             .sources
             .iter()

@@ -21,7 +21,7 @@ use crate::fusion::Fusion;
 use crate::grid::{FlowField, Grid, RgbImage, ScalarMap};
 use crate::proposal::{Proposal, TwoView, default_sigma, flow_to_depth};
 use crate::refine::{RefineOptions, Refinement, refine_pose};
-use crate::scale::align_scales;
+use crate::scale::{align_scales, factor_to_proposals};
 use crate::select::{ScenePreset, Sources, select_sources};
 
 /// One frame of a window: its image, intrinsics and camera-to-world pose.
@@ -52,6 +52,24 @@ pub struct Options {
     /// Which fusion combines the proposals; default: the network where one is loaded,
     /// else classical fusion.
     pub fusion: Option<FusionMode>,
+    /// Where the fused depth's metric scale comes from: the fusion's own answer (default)
+    /// or the window's camera translations through the flow proposals.
+    pub scale_from: ScaleFrom,
+}
+
+/// The source of the fused depth's metric scale.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ScaleFrom {
+    /// What the fusion returns. The network's scale comes mostly from the image (it keeps
+    /// about a tenth of the proposals' scale: README "Where the network's metric scale
+    /// comes from"), which suits poses with noise comparable to the baselines.
+    #[default]
+    Fusion,
+    /// The fused depth multiplied by [`crate::scale::factor_to_proposals`], so its scale is
+    /// that of the poses' translations: for poses accurate to well below the baseline. The
+    /// confidence stays the fusion's.
+    Poses,
 }
 
 impl Default for Options {
@@ -64,6 +82,7 @@ impl Default for Options {
             refine: true,
             refine_options: RefineOptions::default(),
             fusion: None,
+            scale_from: ScaleFrom::Fusion,
         }
     }
 }
@@ -170,6 +189,10 @@ pub struct TargetResult {
     pub sources: Vec<SourceResult>,
     /// Sigma used for the confidences, pixels.
     pub sigma: f64,
+    /// The factor `depth` was multiplied by to take the poses' scale (`scale_from: poses`);
+    /// `None` when the fusion's own scale stands (the default, or too few confident flow
+    /// pixels to measure it).
+    pub scale_factor: Option<f64>,
     pub timings: Timings,
 }
 
@@ -326,12 +349,21 @@ fn estimate_target(
         }
         timings.refine_ms += ms_since(clock);
     }
+    let flow_count = slots.len();
     slots.extend(external.iter().map(ExternalProposal::to_slot));
     let clock = Instant::now();
-    let Proposal { depth, confidence } = fusion.fuse(&tf.image, &slots)?;
+    let Proposal { mut depth, confidence } = fusion.fuse(&tf.image, &slots)?;
+    let scale_factor = match options.scale_from {
+        ScaleFrom::Fusion => None,
+        ScaleFrom::Poses => factor_to_proposals(&depth, &slots[..flow_count]),
+    };
+    if let Some(factor) = scale_factor {
+        let factor = factor as f32;
+        depth.data.iter_mut().for_each(|d| *d *= factor);
+    }
     timings.fusion_ms = ms_since(clock);
     timings.total_ms = ms_since(started);
-    Ok(TargetResult { index: target, depth, confidence, fusion: fusion.mode(), slots, sources: results, sigma, timings })
+    Ok(TargetResult { index: target, depth, confidence, fusion: fusion.mode(), slots, sources: results, sigma, scale_factor, timings })
 }
 
 /// External proposals must have the target's size, depths finite and >= 0, confidences

@@ -12,7 +12,10 @@
 //! variance of a scale error from independent position noise of each camera). The
 //! window's poses still set that common scale; only the proposals' disagreement goes.
 //! Depth and translation scale together, so confidences stay as they are.
+//! [`factor_to_proposals`] gives a fused depth that common scale afterwards (the pipeline
+//! option `scale_from: poses`): the network sets its own scale otherwise.
 
+use crate::grid::ScalarMap;
 use crate::proposal::Proposal;
 
 /// Confidence above which a proposal pixel counts for the scale ratio.
@@ -57,19 +60,40 @@ pub fn align_scales(proposals: &mut [Proposal], baselines: &[f64]) -> Vec<f64> {
     factors
 }
 
+/// The factor that gives a fused `depth` the scale of the target's flow `proposals`, that
+/// is of the window's camera translations (the pipeline option `scale_from: poses`): exp of
+/// the median ln(d_i / D) over every proposal's pixels with depth and confidence >=
+/// [`CONFIDENT`] where D has depth too (pooled; after [`align_scales`] the proposals share one
+/// scale). `None` with fewer such pixels than [`MIN_OVERLAP_FRACTION`] of the image.
+pub fn factor_to_proposals(depth: &ScalarMap, proposals: &[Proposal]) -> Option<f64> {
+    let min_pixels = ((depth.data.len() as f64 * MIN_OVERLAP_FRACTION).ceil() as usize).max(1);
+    let logs = proposals
+        .iter()
+        .flat_map(|p| p.depth.data.iter().zip(&p.confidence.data).zip(&depth.data))
+        .filter(|((d, c), fused)| **d > 0.0 && **c >= CONFIDENT && **fused > 0.0)
+        .map(|((d, _), fused)| (d / fused).ln())
+        .collect();
+    median(logs, min_pixels).map(f64::exp)
+}
+
 /// The median of ln(d_a / d_b) over the pixels where both have depth and confidence >=
 /// [`CONFIDENT`], or `None` with fewer than `min_overlap` such pixels.
 fn median_log_ratio(a: &Proposal, b: &Proposal, min_overlap: usize) -> Option<f64> {
     let confident = |p: &Proposal, i: usize| p.depth.data[i] > 0.0 && p.confidence.data[i] >= CONFIDENT;
-    let mut logs: Vec<f32> = (0..a.depth.data.len())
+    let logs = (0..a.depth.data.len())
         .filter(|&i| confident(a, i) && confident(b, i))
         .map(|i| (a.depth.data[i] / b.depth.data[i]).ln())
         .collect();
-    if logs.len() < min_overlap {
+    median(logs, min_overlap)
+}
+
+/// The (upper) median of `values`, or `None` with fewer than `min_count` of them.
+fn median(mut values: Vec<f32>, min_count: usize) -> Option<f64> {
+    if values.len() < min_count {
         return None;
     }
-    let mid = logs.len() / 2;
-    let (_, median, _) = logs.select_nth_unstable_by(mid, f32::total_cmp);
+    let mid = values.len() / 2;
+    let (_, median, _) = values.select_nth_unstable_by(mid, f32::total_cmp);
     Some(f64::from(*median))
 }
 
@@ -106,6 +130,23 @@ mod tests {
         }
         // Confidences are untouched.
         assert_eq!(ps[1].confidence.data[0], 0.1);
+    }
+
+    #[test]
+    fn the_fused_depth_takes_the_confident_proposal_pixels_scale() {
+        let truth: Vec<f32> = (0..200).map(|i| 1.0 + i as f32 / 100.0).collect();
+        let fused = Grid { width: 200, height: 1, data: truth.iter().map(|d| 2.0 * d).collect() };
+        // Both proposals 0.9 x truth where confident; wrong (and unconfident) elsewhere.
+        let p = |from: usize| {
+            let depth = truth.iter().enumerate().map(|(i, d)| if i < from { 50.0 } else { 0.9 * d }).collect();
+            proposal(depth, (0..200).map(|i| if i < from { 0.2 } else { 0.7 }).collect())
+        };
+        let factor = factor_to_proposals(&fused, &[p(40), p(120)]).unwrap();
+        assert!((factor - 0.45).abs() < 1e-5, "{factor}");
+        // One confident pixel of 200 is below MIN_OVERLAP_FRACTION (2 pixels); two reach it.
+        assert_eq!(factor_to_proposals(&fused, &[p(199)]), None);
+        assert!(factor_to_proposals(&fused, &[p(198)]).is_some());
+        assert_eq!(factor_to_proposals(&fused, &[]), None);
     }
 
     #[test]

@@ -144,12 +144,16 @@ fn the_schema_rejects_what_the_loader_rejects() {
     let window = two_view_window(&case, tmp.path(), &case.pose(&case.camera["T_ts_input"]), true);
     let good: Value = serde_json::from_slice(&std::fs::read(&window).unwrap()).unwrap();
     assert!(schema_accepts(&good));
-    let breaks: [fn(&mut Value); 6] = [
+    let mut poses = good.clone();
+    poses["options"]["scale_from"] = json!("poses");
+    assert!(schema_accepts(&poses));
+    let breaks: [fn(&mut Value); 7] = [
         |m| m["frames"][0]["intrinsics"]["fz"] = json!(1.0),
         |m| m["frames"][0]["intrinsics"]["fx"] = json!(-5.0),
         |m| { m["frames"][1].as_object_mut().unwrap().remove("c2w"); },
         |m| m["frames"][1]["w2c"] = m["frames"][1]["c2w"].clone(),
         |m| m["options"]["scene"] = json!("underwater"),
+        |m| m["options"]["scale_from"] = json!("gps"),
         |m| m["frames"][0]["c2w"][3] = json!([0, 0, 1]),
     ];
     for (i, b) in breaks.iter().enumerate() {
@@ -174,6 +178,7 @@ fn bad_input_is_a_one_line_error_with_exit_code_2_and_no_outputs() {
     assert_rejected(|_, m| m["targets"] = json!(["nope"]), "targets[0]: no frame is named 'nope'");
     assert_rejected(|_, m| m["options"]["min_baseline_m"] = json!(50.0), "has no source");
     assert_rejected(|_, m| m["options"]["sigma"] = json!(0.0), "options.sigma");
+    assert_rejected(|_, m| m["options"]["scale_from"] = json!("gps"), "options.scale_from: unknown variant `gps`");
     assert_rejected(|_, m| m["frames"][1]["name"] = json!("target"), "frames[1].name: 'target' is also the name of frames[0]");
     assert_rejected(|dir, _| std::fs::remove_file(dir.join("flow/target_source.flo")).unwrap(), "no flow for target -> source: expected target_source.flo, target_source.npy or target_source.png");
     assert_rejected(|dir, _| {

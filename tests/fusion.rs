@@ -11,7 +11,7 @@ use flowdepth::fusion::classical::ClassicalFusion;
 use flowdepth::fusion::onnx::{OnnxFusion, OnnxFusionOptions};
 use flowdepth::fusion::{Fusion, FusionMode, Fusions};
 use flowdepth::grid::{Grid, ScalarMap};
-use flowdepth::pipeline::{ExternalProposal, Frame, Options, Request, SourceResult, TargetResult, estimate};
+use flowdepth::pipeline::{ExternalProposal, Frame, Options, Request, ScaleFrom, SourceResult, TargetResult, estimate};
 use flowdepth::proposal::Proposal;
 use flowdepth::refine::RefineOptions;
 use flowdepth::select::ScenePreset;
@@ -357,4 +357,42 @@ fn fusions_pick_the_requested_mode() {
     let r = estimate(&Request { frames: &frames, targets: Some(&[2]), options: &opts, external: &external }, &BuiltinFlow::new(Preset::Fast), &fusions).unwrap();
     assert_eq!(r[0].fusion, FusionMode::Onnx);
     assert!(r[0].depth.data.iter().all(|&d| d > 0.0), "the network output is dense");
+}
+
+/// `scale_from: poses`: the fused depth is rescaled so that its median ln ratio to the
+/// confident flow proposals is 0, and the factor is reported. The `fusion_log_s` test model
+/// answers s x slot 0 (s: the median confident depth, a few metres here), so its own scale
+/// is far from the proposals'.
+#[test]
+fn scale_from_poses_gives_the_fused_depth_the_proposals_scale() {
+    let fusions = Fusions::new(Some(OnnxFusion::load(&test_model("fusion_log_s"), &OnnxFusionOptions::default()).unwrap()));
+    let (frames, gt) = room(4);
+    let external = BTreeMap::from([(2, vec![ExternalProposal { depth: gt.clone(), confidence: None }])]);
+    let run = |scale_from: ScaleFrom| {
+        let opts = Options { scale_from, ..options(FusionMode::Onnx) };
+        estimate(&Request { frames: &frames, targets: Some(&[2]), options: &opts, external: &external }, &BuiltinFlow::new(Preset::Fast), &fusions).unwrap().remove(0)
+    };
+    let own = run(ScaleFrom::Fusion);
+    let poses = run(ScaleFrom::Poses);
+    assert_eq!(own.scale_factor, None);
+    let factor = poses.scale_factor.expect("a factor");
+    // The median ln(d / D) over the confident pixels of the two flow proposals (not the
+    // external one, slot 2).
+    let median_log = |r: &TargetResult| {
+        let mut v: Vec<f64> = r.slots[..2]
+            .iter()
+            .flat_map(|p| p.depth.data.iter().zip(&p.confidence.data).zip(&r.depth.data))
+            .filter(|((d, c), fused)| **d > 0.0 && **c >= 0.5 && **fused > 0.0)
+            .map(|((d, _), fused)| f64::from(d / fused).ln())
+            .collect();
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    assert!(median_log(&own).abs() > 0.5, "the test needs a fusion off the proposals' scale: {}", median_log(&own));
+    assert!(median_log(&poses).abs() < 1e-4, "{}", median_log(&poses));
+    assert!((factor.ln() - median_log(&own)).abs() < 1e-4, "factor {factor}");
+    for (a, b) in poses.depth.data.iter().zip(&own.depth.data) {
+        assert!((a - b * factor as f32).abs() <= 1e-5 * a.max(1.0));
+    }
+    assert_eq!(poses.confidence, own.confidence, "the confidence stays the fusion's");
 }

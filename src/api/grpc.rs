@@ -23,7 +23,7 @@ use crate::camera::{Intrinsics, PoseConvention};
 use crate::error::{Error, Result};
 use crate::flow::builtin::Preset;
 use crate::fusion::FusionMode;
-use crate::pipeline::{Direction, Options, TargetResult};
+use crate::pipeline::{Direction, Options, ScaleFrom, TargetResult};
 use crate::outputs::{OutputOptions, target_summary};
 use crate::refine::RefineOptions;
 use crate::select::ScenePreset;
@@ -123,6 +123,10 @@ pub fn options(o: Option<pb::Options>) -> Result<(Options, FlowChoice, OutputSpe
             pb::FusionMode::None => Some(FusionMode::None),
             pb::FusionMode::Classical => Some(FusionMode::Classical),
             pb::FusionMode::Onnx => Some(FusionMode::Onnx),
+        },
+        scale_from: match enum_value::<pb::ScaleFrom>("options.scale_from", o.scale_from)? {
+            pb::ScaleFrom::Unspecified | pb::ScaleFrom::Fusion => ScaleFrom::Fusion,
+            pb::ScaleFrom::Poses => ScaleFrom::Poses,
         },
     };
     let flow = FlowChoice {
@@ -240,6 +244,7 @@ pub fn target_result(r: &TargetResult, e: EncodedTarget, names: &[&str]) -> pb::
             .collect(),
         sigma: t.sigma,
         coverage: t.coverage,
+        scale_factor: t.scale_factor,
         timings: Some(pb::StageTimings {
             flow_ms: t.timings.flow_ms,
             refine_ms: t.timings.refine_ms,

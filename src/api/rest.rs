@@ -88,6 +88,10 @@ pub struct OptionsDoc {
     pub refine_options: Option<serde_json::Value>,
     /// `none`, `classical` or `onnx`; default: the network where loaded, else classical.
     pub fusion: Option<String>,
+    /// Where the fused depth's metric scale comes from: `fusion` (default: the fusion's own)
+    /// or `poses` (the fused depth rescaled to the flow proposals', i.e. to the poses'
+    /// translations; for poses accurate to well below the baseline).
+    pub scale_from: Option<String>,
 }
 
 #[derive(Debug, Clone, Copy, Deserialize, Serialize, ToSchema)]

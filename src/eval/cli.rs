@@ -9,11 +9,11 @@ use super::fusion_data::PoseNoise;
 use super::metrics::Crop;
 use super::progress::ProgressMode;
 use super::run::{EvalConfig, Format, Selection, Shard, parse_crop, run};
-use crate::api::config::{FlowArgs, FlowBackend, FusionArgs};
+use crate::api::config::{FlowArgs, FlowBackend, FusionArgs, parse_enum};
 use crate::error::{Error, Result};
 use crate::flow::FlowProvider;
 use crate::fusion::{FusionMode, Fusions};
-use crate::pipeline::Options;
+use crate::pipeline::{Options, ScaleFrom};
 use crate::refine::RefineOptions;
 
 /// `flowdepth eval [merge]`: everything the CLI's `Eval` variant holds.
@@ -104,6 +104,10 @@ pub struct EvalArgs {
     /// reach it).
     #[arg(long, env = "FLOWDEPTH_EVAL_SOURCES_PER_SIDE", default_value_t = 1)]
     pub sources_per_side: usize,
+    /// Where the fused depth's metric scale comes from: `fusion` (its own) or `poses` (the
+    /// flow proposals', i.e. the poses' translations; README "Metric scale from the poses").
+    #[arg(long, env = "FLOWDEPTH_EVAL_SCALE_FROM", default_value = "fusion", value_parser = parse_enum::<ScaleFrom>)]
+    pub scale_from: ScaleFrom,
     /// Ground truth at or beyond this is not evaluated, metres (default: KITTI 80, indoor 10).
     #[arg(long, env = "FLOWDEPTH_EVAL_MAX_DEPTH")]
     pub max_depth: Option<f64>,
@@ -157,6 +161,7 @@ impl EvalArgs {
             refine: !self.no_refine,
             refine_options,
             fusion,
+            scale_from: self.scale_from,
             ..Options::default()
         };
         options.validate()?;
