@@ -35,8 +35,7 @@ pub fn align_scales(proposals: &mut [Proposal], baselines: &[f64]) -> Vec<f64> {
     let Some((reference, others)) = proposals.split_first() else {
         return factors;
     };
-    let pixels = reference.depth.data.len();
-    let min_overlap = ((pixels as f64 * MIN_OVERLAP_FRACTION).ceil() as usize).max(1);
+    let min_overlap = min_pixels(reference.depth.data.len());
     // ln(d_i / d_0) of every proposal that overlaps the reference (0 for the reference).
     let ratios: Vec<Option<f64>> = std::iter::once(Some(0.0))
         .chain(others.iter().map(|p| median_log_ratio(p, reference, min_overlap)))
@@ -66,14 +65,18 @@ pub fn align_scales(proposals: &mut [Proposal], baselines: &[f64]) -> Vec<f64> {
 /// [`CONFIDENT`] where D has depth too (pooled; after [`align_scales`] the proposals share one
 /// scale). `None` with fewer such pixels than [`MIN_OVERLAP_FRACTION`] of the image.
 pub fn factor_to_proposals(depth: &ScalarMap, proposals: &[Proposal]) -> Option<f64> {
-    let min_pixels = ((depth.data.len() as f64 * MIN_OVERLAP_FRACTION).ceil() as usize).max(1);
     let logs = proposals
         .iter()
         .flat_map(|p| p.depth.data.iter().zip(&p.confidence.data).zip(&depth.data))
         .filter(|((d, c), fused)| **d > 0.0 && **c >= CONFIDENT && **fused > 0.0)
         .map(|((d, _), fused)| (d / fused).ln())
         .collect();
-    median(logs, min_pixels).map(f64::exp)
+    median(logs, min_pixels(depth.data.len())).map(f64::exp)
+}
+
+/// [`MIN_OVERLAP_FRACTION`] of an image of `pixels` pixels, at least 1.
+fn min_pixels(pixels: usize) -> usize {
+    ((pixels as f64 * MIN_OVERLAP_FRACTION).ceil() as usize).max(1)
 }
 
 /// The median of ln(d_a / d_b) over the pixels where both have depth and confidence >=
@@ -87,8 +90,9 @@ fn median_log_ratio(a: &Proposal, b: &Proposal, min_overlap: usize) -> Option<f6
     median(logs, min_overlap)
 }
 
-/// The (upper) median of `values`, or `None` with fewer than `min_count` of them.
-fn median(mut values: Vec<f32>, min_count: usize) -> Option<f64> {
+/// The upper median (element n / 2 in sorted order) of `values`, or `None` with fewer than
+/// `min_count` of them.
+pub(crate) fn median(mut values: Vec<f32>, min_count: usize) -> Option<f64> {
     if values.len() < min_count {
         return None;
     }

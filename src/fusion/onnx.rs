@@ -182,20 +182,15 @@ fn check_model(session: &ort::session::Session, config: &FusionModelConfig) -> s
 
 /// The scale s of the contract: the median depth of confident slot pixels.
 pub fn proposal_scale(slots: &[Proposal]) -> Option<f32> {
-    for threshold in [0.5f32, 0.05] {
-        let mut depths: Vec<f32> = slots
+    [0.5f32, 0.05].into_iter().find_map(|threshold| {
+        let depths = slots
             .iter()
             .flat_map(|p| p.depth.data.iter().zip(&p.confidence.data))
             .filter(|(d, c)| **d > 0.0 && **c >= threshold)
             .map(|(d, _)| *d)
             .collect();
-        if !depths.is_empty() {
-            let mid = depths.len() / 2;
-            let (_, m, _) = depths.select_nth_unstable_by(mid, f32::total_cmp);
-            return Some(*m);
-        }
-    }
-    None
+        crate::scale::median(depths, 1).map(|m| m as f32)
+    })
 }
 
 /// Network-resolution planes: size before padding and after.
