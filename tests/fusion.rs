@@ -116,8 +116,12 @@ fn two_sources_per_side_fill_four_slots_and_give_way_to_external_ones() {
 }
 
 /// The median of ln(d / gt) over the pixels where a slot is confident.
-fn median_log_error(slot: &Proposal, gt: &ScalarMap) -> f64 {
-    let mut v: Vec<f64> = slot.depth.data.iter().zip(&slot.confidence.data).zip(&gt.data)
+/// The upper median of ln(d / reference) over the pixels of `slots` (pooled) with
+/// confidence >= 0.5 where both have depth.
+fn median_log_error(slots: &[Proposal], reference: &ScalarMap) -> f64 {
+    let mut v: Vec<f64> = slots
+        .iter()
+        .flat_map(|slot| slot.depth.data.iter().zip(&slot.confidence.data).zip(&reference.data))
         .filter(|((d, c), g)| **d > 0.0 && **c >= 0.5 && **g > 0.0)
         .map(|((d, _), g)| f64::from(d / g).ln())
         .collect();
@@ -142,7 +146,7 @@ fn a_target_s_proposals_are_brought_to_one_scale() {
     }
     let slot_of = |r: &TargetResult, i: usize| {
         let rank = r.sources.iter().filter(|s| s.baseline_m < source(r, i).baseline_m).count();
-        median_log_error(&r.slots[rank], &gt)
+        median_log_error(std::slice::from_ref(&r.slots[rank]), &gt)
     };
     let own = estimate_with(false);
     let (back, fwd) = (slot_of(&own, 0), slot_of(&own, 4));
@@ -378,16 +382,7 @@ fn scale_from_poses_gives_the_fused_depth_the_proposals_scale() {
     let factor = poses.scale_factor.expect("a factor");
     // The median ln(d / D) over the confident pixels of the two flow proposals (not the
     // external one, slot 2).
-    let median_log = |r: &TargetResult| {
-        let mut v: Vec<f64> = r.slots[..2]
-            .iter()
-            .flat_map(|p| p.depth.data.iter().zip(&p.confidence.data).zip(&r.depth.data))
-            .filter(|((d, c), fused)| **d > 0.0 && **c >= 0.5 && **fused > 0.0)
-            .map(|((d, _), fused)| f64::from(d / fused).ln())
-            .collect();
-        v.sort_by(f64::total_cmp);
-        v[v.len() / 2]
-    };
+    let median_log = |r: &TargetResult| median_log_error(&r.slots[..2], &r.depth);
     assert!(median_log(&own).abs() > 0.5, "the test needs a fusion off the proposals' scale: {}", median_log(&own));
     assert!(median_log(&poses).abs() < 1e-4, "{}", median_log(&poses));
     assert!((factor.ln() - median_log(&own)).abs() < 1e-4, "factor {factor}");

@@ -144,6 +144,9 @@ const ROWS: [&str; 8] = [
     "network, RGB only",
 ];
 
+/// The row of [`ROWS`] whose confidence the deciles rank: network + refinement.
+const REFINED: usize = 3;
+
 /// Scores of one dataset.
 struct Scores {
     rows: Vec<Vec<Report>>,
@@ -192,15 +195,11 @@ fn evaluate(sequence: &Sequence, first: usize, settings: &Settings, flow: &dyn F
         let gt_px = gt.data.iter().filter(|&&d| d > 0.0).count();
         scores.coverage.push(best_depth.data.iter().zip(&gt.data).filter(|(d, g)| **d > 0.0 && **g > 0.0).count() as f64 / gt_px.max(1) as f64);
         let mut preds: Vec<Option<ScalarMap>> = vec![Some(best_depth), Some(classical.fuse(image, &slots)?.depth)];
+        let mut refined_confidence = None;
         match network {
             Some(net) => {
                 let with_refine = net.fuse(image, &slots)?;
-                let scale = image_report(&with_refine.depth, &gt, &metrics)?.and_then(|r| r.median_scaled.scale).unwrap_or(1.0) as f32;
-                for (p, (&d, &g)) in with_refine.confidence.data.iter().zip(with_refine.depth.data.iter().zip(&gt.data)) {
-                    if g > 0.0 && (g as f64) < metrics.max_depth && d > 0.0 {
-                        all_conf.push((*p, (d - g).abs() / g, (scale * d - g).abs() / g));
-                    }
-                }
+                refined_confidence = Some(with_refine.confidence);
                 // Through the pipeline, which decides which extra sources give way to it.
                 let external = ExternalProposal { depth: simulated_external(&gt, &mut rng), confidence: None };
                 let with_external = run(true, Some(NOISE.rotation_deg), true, vec![external])?.unwrap_or_default();
@@ -216,13 +215,25 @@ fn evaluate(sequence: &Sequence, first: usize, settings: &Settings, flow: &dyn F
             }
             None => preds.extend([None, None, None, None, None, None]),
         }
-        for (i, pred) in preds.into_iter().enumerate() {
+        // The refined row's median scale of this image, for the median-scaled deciles.
+        let mut refined_scale = 1.0;
+        for (i, pred) in preds.iter().enumerate() {
             let Some(pred) = pred else { continue };
             if i > 0 && pred.data.iter().any(|&d| !(d > 0.0)) {
                 scores.dense[i] = false;
             }
-            if let Some(r) = image_report(&pred, &gt, &metrics)? {
+            if let Some(r) = image_report(pred, &gt, &metrics)? {
+                if i == REFINED {
+                    refined_scale = r.median_scaled.scale.unwrap_or(1.0) as f32;
+                }
                 scores.rows[i].push(r);
+            }
+        }
+        if let (Some(confidence), Some(depth)) = (refined_confidence, &preds[REFINED]) {
+            for (p, (&d, &g)) in confidence.data.iter().zip(depth.data.iter().zip(&gt.data)) {
+                if g > 0.0 && (g as f64) < metrics.max_depth && d > 0.0 {
+                    all_conf.push((*p, (d - g).abs() / g, (refined_scale * d - g).abs() / g));
+                }
             }
         }
     }
