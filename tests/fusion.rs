@@ -115,7 +115,6 @@ fn two_sources_per_side_fill_four_slots_and_give_way_to_external_ones() {
     assert!(e.contains("options.sources_per_side: must be 1 or 2, got 3"), "{e}");
 }
 
-/// The median of ln(d / gt) over the pixels where a slot is confident.
 /// The upper median of ln(d / reference) over the pixels of `slots` (pooled) with
 /// confidence >= 0.5 where both have depth.
 fn median_log_error(slots: &[Proposal], reference: &ScalarMap) -> f64 {
