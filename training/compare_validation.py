@@ -1,5 +1,5 @@
 """Choosing between training runs: every model fuses the validation samples of a training
-export (splits.is_validation: 7-Scenes redkitchen 110-129 and ICL-NUIM 95-114; never
+export (splits.is_validation: 7-Scenes redkitchen 180-199 and ICL-NUIM 130-149; never
 trained on, and not the held-out frames) exactly as flowdepth does (contract.fuse, flip
 average on unless --no-flip), scored against the full-resolution ground truth as
 eval_heldout.py scores (indoor range, metric and median-scaled). Per model and sequence:

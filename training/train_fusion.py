@@ -52,7 +52,7 @@ ROOT = os.path.dirname(HERE)
 sys.path.insert(0, HERE)
 import contract as C  # noqa: E402
 from fusion_net import DEFAULT_WIDTHS, ExportWrapper, FusionNet, parameter_count  # noqa: E402
-import splits  # noqa: E402
+from splits import VAL_ICL_FROM, VAL_SEVEN_SCENES_FROM, VAL_SYNTHETIC_EVERY, is_validation  # noqa: E402
 
 DOWNSAMPLE = 2
 PAD_MULTIPLE = 16
@@ -468,8 +468,8 @@ def main():
         val_entries = entries[-2:]
         train_entries = entries[:-2] or entries
     else:
-        val_entries = [e for e in entries if splits.role(e) == "validation"]
-        train_entries = [e for e in entries if splits.role(e) == "train"]
+        val_entries = [e for e in entries if is_validation(e)]
+        train_entries = [e for e in entries if not is_validation(e)]
     train = [load_sample(args.data, e) for e in train_entries]
     val = [load_sample(args.data, e) for e in val_entries]
     load_s = time.time() - t0
@@ -482,8 +482,8 @@ def main():
     counts = {}
     for e in entries:
         key = e["source"]
-        counts.setdefault(key, {"train": 0, "validation": 0, "left_out": 0})
-        counts[key]["validation" if e in val_entries else "train" if e in train_entries else "left_out"] += 1
+        counts.setdefault(key, {"train": 0, "validation": 0})
+        counts[key]["validation" if e in val_entries else "train"] += 1
     print(f"loaded {len(train)} training and {len(val)} validation samples in {load_s:.0f} s; groups "
           + ", ".join(f"{g}: {len(groups[g])}" for g in names), flush=True)
 
@@ -563,7 +563,7 @@ def main():
                 "synthetic": "flowdepth's procedural streets and rooms (src/synthetic.rs)",
             },
             "held_out_never_trained_on": "7-Scenes redkitchen 200-299, ICL-NUIM livingroom1 150-210",
-            "validation": f"monitoring, and the choice between runs (compare_validation.py, bench fusion --split validation): {splits.describe()}" if not args.smoke else "smoke: the last 2 samples",
+            "validation": f"monitoring, and the choice between runs (compare_validation.py): 7-Scenes targets >= {VAL_SEVEN_SCENES_FROM}, ICL-NUIM >= {VAL_ICL_FROM}, every {VAL_SYNTHETIC_EVERY}th synthetic" if not args.smoke else "smoke: the last 2 samples",
         },
         "seed": args.seed,
         "steps": args.steps,

@@ -29,7 +29,6 @@
 
 use std::collections::HashMap;
 use std::fmt::Write as _;
-use std::ops::Range;
 use std::path::Path;
 use std::sync::Mutex;
 
@@ -115,8 +114,7 @@ pub enum Split {
     /// 7-Scenes redkitchen 200-299 and ICL-NUIM 150-210 (never trained on).
     Heldout,
     /// The validation targets of the training export (`training/splits.py`): 7-Scenes
-    /// 110-129 and ICL-NUIM 95-114, sources among 85-154 and 70-139 (training range).
-    /// Nearly all have sources on both sides, as most targets of a video do.
+    /// 180-199 and ICL-NUIM 130-149, sources among 140-199 and 90-149 (training range).
     Validation,
 }
 
@@ -163,8 +161,8 @@ fn masked(p: &Proposal, threshold: f32) -> ScalarMap {
     Grid { width: p.depth.width, height: p.depth.height, data: p.depth.data.iter().zip(&p.confidence.data).map(|(&d, &c)| if c >= threshold { d } else { 0.0 }).collect() }
 }
 
-/// Scores the targets `targets` (indices into it, every `settings.step`-th) of a sequence.
-fn evaluate(sequence: &Sequence, targets: Range<usize>, settings: &Settings, flow: &dyn FlowEstimator, network: Option<&OnnxFusion>, seed: u64) -> Result<Scores> {
+/// Scores the targets `first..` (every `settings.step`-th) of a sequence.
+fn evaluate(sequence: &Sequence, first: usize, settings: &Settings, flow: &dyn FlowEstimator, network: Option<&OnnxFusion>, seed: u64) -> Result<Scores> {
     let frames = sequence.frames.iter().map(|f| f.load()).collect::<Result<Vec<_>>>()?;
     let metrics = EvalSettings::indoor();
     let noise = NOISE;
@@ -175,7 +173,7 @@ fn evaluate(sequence: &Sequence, targets: Range<usize>, settings: &Settings, flo
     let mut scores = Scores { rows: vec![Vec::new(); ROWS.len()], coverage: Vec::new(), dense: vec![true; ROWS.len()], deciles: vec![(0.0, 0.0, 0); 10] };
     // (confidence, abs_rel, median-scaled abs_rel) of every scored pixel.
     let mut all_conf: Vec<(f32, f32, f32)> = Vec::new();
-    for t in (targets.start..targets.end.min(frames.len())).step_by(settings.step) {
+    for t in (first..frames.len()).step_by(settings.step) {
         let noisy = perturb_frames(&frames, t, &noise, true, &mut rng);
         let Some(gt) = sequence.frames[t].ground_truth(frames[t].image.width, frames[t].image.height)? else { continue };
         let run = |refine: bool, rotation_prior_deg: Option<f64>, align_scales: bool, external: Vec<ExternalProposal>| -> Result<Option<Vec<Proposal>>> {
@@ -258,15 +256,15 @@ pub fn run(data_root: &Path, network: Option<&OnnxFusion>, settings: &Settings) 
     }
     let icl = data_root.join("icl_nuim_augmented/livingroom1_clean_micro");
     let icl_poses = icl.join("trajectory_open3d_estimated.log");
-    // (name, sequence, the indices of its targets)
+    // (name, sequence, index of its first target)
     let sets = match settings.split {
         Split::Heldout => [
-            ("7-Scenes redkitchen 200-299".to_string(), seven_scenes::load(&kitchen, 200..300)?, 0..100),
-            ("ICL-NUIM livingroom1 150-210".to_string(), icl_nuim::load(&icl, &icl_poses, 150..211)?, 0..61),
+            ("7-Scenes redkitchen 200-299".to_string(), seven_scenes::load(&kitchen, 200..300)?, 0),
+            ("ICL-NUIM livingroom1 150-210".to_string(), icl_nuim::load(&icl, &icl_poses, 150..211)?, 0),
         ],
         Split::Validation => [
-            ("7-Scenes redkitchen 110-129 (validation)".to_string(), seven_scenes::load(&kitchen, 85..155)?, 25..45),
-            ("ICL-NUIM livingroom1 95-114 (validation)".to_string(), icl_nuim::load(&icl, &icl_poses, 70..140)?, 25..45),
+            ("7-Scenes redkitchen 180-199 (validation)".to_string(), seven_scenes::load(&kitchen, 140..200)?, 40),
+            ("ICL-NUIM livingroom1 130-149 (validation)".to_string(), icl_nuim::load(&icl, &icl_poses, 90..150)?, 40),
         ],
     };
     let step = settings.step;
@@ -278,8 +276,8 @@ pub fn run(data_root: &Path, network: Option<&OnnxFusion>, settings: &Settings) 
     if network.is_none() {
         let _ = writeln!(out, "(no fusion model loaded: network rows left out)\n");
     }
-    for (name, sequence, targets) in sets {
-        let s = evaluate(&sequence, targets, settings, &flow, network, 11)?;
+    for (name, sequence, first) in &sets {
+        let s = evaluate(sequence, *first, settings, &flow, network, 11)?;
         let _ = writeln!(out, "## {name} (every {step}th frame a target; source poses perturbed by 1 deg / 5 cm; refinement with a 1 deg rotation prior unless said{changed})\n");
         let _ = writeln!(out, "| row | images | abs_rel | sq_rel | rmse | rmse_log | a1 | abs_rel (med.) | rmse (med.) | a1 (med.) | dense |");
         let _ = writeln!(out, "|---|---|---|---|---|---|---|---|---|---|---|");
