@@ -27,5 +27,6 @@ pub mod scale;
 pub mod select;
 pub mod simd;
 pub mod synthetic;
+pub mod trajectory;
 
 pub use error::{Error, Result};

@@ -20,6 +20,7 @@ use flowdepth::eval::datasets;
 use flowdepth::eval::run::Selection;
 use flowdepth::eval::fusion_data::{self, ExportSettings, ExportSource, PoseNoise};
 use flowdepth::{bench, manifest, outputs, pipeline};
+use flowdepth::pipeline::DEFAULT_POSE_SMOOTHING;
 
 #[derive(Parser)]
 #[command(name = "flowdepth", version, about = "Dense metric video depth from flow-to-depth proposals")]
@@ -94,6 +95,10 @@ enum Command {
         /// Sources per side (the pipeline option `sources_per_side`).
         #[arg(long, default_value_t = 1)]
         sources_per_side: usize,
+        /// Half-width in frames of the camera poses' temporal smoothing (the pipeline
+        /// option `pose_smoothing`; 0: the poses as given).
+        #[arg(long, default_value_t = DEFAULT_POSE_SMOOTHING)]
+        pose_smoothing: usize,
         #[arg(long, default_value_t = 0)]
         seed: u64,
         #[command(flatten)]
@@ -160,6 +165,10 @@ enum BenchCommand {
         /// Sources per side (the pipeline option `sources_per_side`).
         #[arg(long, default_value_t = 1)]
         sources_per_side: usize,
+        /// Half-width in frames of the camera poses' temporal smoothing (the pipeline
+        /// option `pose_smoothing`; 0: the poses as given).
+        #[arg(long, default_value_t = DEFAULT_POSE_SMOOTHING)]
+        pose_smoothing: usize,
         /// Which frames: the held-out ones, or the validation frames of the training range
         /// (for choosing between models and settings without looking at the held-out ones).
         #[arg(long, value_enum, default_value_t = bench::fusion::Split::Heldout)]
@@ -203,9 +212,9 @@ fn main() -> ExitCode {
         Command::Flow { a, b, out, viz, flow: args } => {
             args.estimator(threads).and_then(|e| flow(&a, &b, &out, viz.as_deref(), &e))
         }
-        Command::ExportFusionData { out, sources, pose_noise, pose_noise_at_max, rotation_prior_deg, no_align_scales, sources_per_side, seed, flow } => {
+        Command::ExportFusionData { out, sources, pose_noise, pose_noise_at_max, rotation_prior_deg, no_align_scales, sources_per_side, pose_smoothing, seed, flow } => {
             let refine = RefineOptions { rotation_prior_deg, align_scales: !no_align_scales, ..RefineOptions::default() };
-            refine.validate().and_then(|()| flow.estimator(threads)).and_then(|e| export_fusion_data(&out, &sources, pose_noise, pose_noise_at_max, refine, sources_per_side, seed, &e))
+            refine.validate().and_then(|()| flow.estimator(threads)).and_then(|e| export_fusion_data(&out, &sources, pose_noise, pose_noise_at_max, refine, (sources_per_side, pose_smoothing), seed, &e))
         }
         Command::Serve(args) => flowdepth::api::serve(args, threads),
         Command::Eval(cli) => flowdepth::eval::cli::main(&cli, threads),
@@ -214,8 +223,8 @@ fn main() -> ExitCode {
             bench::geometry::run(threads, runs).map(|report| print!("{report}"))
         }
         Command::Bench { which: BenchCommand::Flow { data, runs } } => bench::flow::run(&data, threads, runs).map(|_| ()),
-        Command::Bench { which: BenchCommand::Fusion { data, step, sources_per_side, split, preset, fusion } } => fusion.fusions(threads, None).and_then(|f| {
-            let settings = bench::fusion::Settings { step: step.max(1), sources_per_side, split, preset };
+        Command::Bench { which: BenchCommand::Fusion { data, step, sources_per_side, pose_smoothing, split, preset, fusion } } => fusion.fusions(threads, None).and_then(|f| {
+            let settings = bench::fusion::Settings { step: step.max(1), sources_per_side, pose_smoothing, split, preset };
             bench::fusion::run(&data, f.network(), &settings).map(|report| print!("{report}"))
         }),
         Command::Bench { which: BenchCommand::Pipeline { runs, fusion } } => fusion.fusions(threads, None).and_then(|f| {
@@ -276,7 +285,7 @@ fn export_fusion_data(
     noise: PoseNoise,
     at_max_share: f64,
     refine: RefineOptions,
-    sources_per_side: usize,
+    (sources_per_side, pose_smoothing): (usize, usize),
     seed: u64,
     flows: &dyn FlowProvider,
 ) -> flowdepth::Result<()> {
@@ -315,7 +324,7 @@ fn export_fusion_data(
         .map(|(label, sequence, targets)| ExportSource::Sequence { label, sequence, targets: targets.clone() })
         .collect();
     sources.extend(synthetic.into_iter().map(|count| ExportSource::Synthetic { count }));
-    let settings = ExportSettings { flows, noise, at_max_share, seed, refine: Some(refine), sources_per_side };
+    let settings = ExportSettings { flows, noise, at_max_share, seed, refine: Some(refine), sources_per_side, pose_smoothing };
     let n = fusion_data::export(out, &sources, &settings)?;
     println!("wrote {n} samples to {}", out.display());
     Ok(())

@@ -23,6 +23,7 @@ use crate::proposal::{Proposal, TwoView, default_sigma, flow_to_depth};
 use crate::refine::{RefineOptions, Refinement, refine_pose};
 use crate::scale::{align_scales, factor_to_proposals};
 use crate::select::{ScenePreset, Sources, select_sources};
+use crate::trajectory::smooth_poses;
 
 /// One frame of a window: its image, intrinsics and camera-to-world pose.
 #[derive(Debug, Clone)]
@@ -44,6 +45,9 @@ pub struct Options {
     /// Sources per side, 1 (the paper) or 2 (the second beyond 2 T, [`crate::select`]); the
     /// second ones only take slots that external proposals leave free.
     pub sources_per_side: usize,
+    /// Half-width in frames of the camera poses' temporal smoothing
+    /// ([`crate::trajectory`]); 0: the poses as given.
+    pub pose_smoothing: usize,
     /// Confidence scale in pixels at the target's own width; default 20 * width / 1242.
     pub sigma: Option<f64>,
     /// Refine each relative pose before computing its proposal (paper eq. 4).
@@ -56,6 +60,12 @@ pub struct Options {
     /// or the window's camera translations through the flow proposals.
     pub scale_from: ScaleFrom,
 }
+
+/// The default `pose_smoothing`: a line through 17 frames, about half a second of video
+/// at 30 fps (README "Smoothed camera poses").
+pub const DEFAULT_POSE_SMOOTHING: usize = 8;
+/// The largest `pose_smoothing` accepted.
+pub const MAX_POSE_SMOOTHING: usize = 1000;
 
 /// The source of the fused depth's metric scale.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -78,6 +88,7 @@ impl Default for Options {
             min_baseline_m: None,
             scene: ScenePreset::Outdoor,
             sources_per_side: 1,
+            pose_smoothing: DEFAULT_POSE_SMOOTHING,
             sigma: None,
             refine: true,
             refine_options: RefineOptions::default(),
@@ -92,6 +103,17 @@ impl Options {
         self.min_baseline_m.unwrap_or_else(|| self.scene.min_baseline_m())
     }
 
+    /// The window's camera-to-world poses as the pipeline uses them: as given, or with
+    /// centres and rotations smoothed (`pose_smoothing`).
+    pub fn poses(&self, frames: &[Frame]) -> Vec<Pose> {
+        smooth_poses(&frames.iter().map(|f| f.c2w).collect::<Vec<_>>(), self.pose_smoothing)
+    }
+
+    /// The camera centres of [`Options::poses`].
+    pub fn centres(&self, frames: &[Frame]) -> Vec<Vector3<f64>> {
+        self.poses(frames).iter().map(centre).collect()
+    }
+
     /// The sources of `target` among the camera centres of a window, by these options.
     pub fn sources(&self, centres: &[Vector3<f64>], target: usize) -> Sources {
         select_sources(centres, target, self.threshold_m(), self.sources_per_side)
@@ -103,6 +125,9 @@ impl Options {
         }
         if !(1..=SLOTS / 2).contains(&self.sources_per_side) {
             return Err(Error::invalid("options.sources_per_side", format!("must be 1 or {}, got {}", SLOTS / 2, self.sources_per_side)));
+        }
+        if self.pose_smoothing > MAX_POSE_SMOOTHING {
+            return Err(Error::invalid("options.pose_smoothing", format!("must be at most {MAX_POSE_SMOOTHING} frames, got {}", self.pose_smoothing)));
         }
         if let Some(s) = self.sigma && !(s.is_finite() && s > 0.0) {
             return Err(Error::invalid("options.sigma", format!("must be a finite number > 0, got {s}")));
@@ -213,12 +238,10 @@ pub fn validate_window(frames: &[Frame]) -> Result<()> {
     Ok(())
 }
 
-/// The sources of each target (default targets: every frame that has a source), or an
-/// error naming a target without one.
-pub fn plan(frames: &[Frame], targets: Option<&[usize]>, options: &Options) -> Result<Vec<(usize, Sources)>> {
-    validate_window(frames)?;
-    options.validate()?;
-    let centres: Vec<_> = frames.iter().map(|f| centre(&f.c2w)).collect();
+/// The sources of each target (default targets: every frame that has a source) among the
+/// window's `poses` ([`Options::poses`]), or an error naming a target without one.
+pub fn plan(frames: &[Frame], poses: &[Pose], targets: Option<&[usize]>, options: &Options) -> Result<Vec<(usize, Sources)>> {
+    let centres: Vec<_> = poses.iter().map(centre).collect();
     let threshold = options.threshold_m();
     let Some(targets) = targets else {
         let all: Vec<_> = (0..frames.len())
@@ -264,7 +287,10 @@ pub fn plan(frames: &[Frame], targets: Option<&[usize]>, options: &Options) -> R
 
 /// Runs the pipeline on every planned target.
 pub fn estimate(request: &Request, flows: &dyn FlowProvider, fusions: &Fusions) -> Result<Vec<TargetResult>> {
-    let mut plan = plan(request.frames, request.targets, request.options)?;
+    validate_window(request.frames)?;
+    request.options.validate()?;
+    let poses = request.options.poses(request.frames);
+    let mut plan = plan(request.frames, &poses, request.targets, request.options)?;
     for (&target, proposals) in request.external {
         check_external(request.frames, target, proposals)?;
     }
@@ -285,13 +311,15 @@ pub fn estimate(request: &Request, flows: &dyn FlowProvider, fusions: &Fusions) 
     plan.into_iter()
         .map(|(target, sources)| {
             let external = request.external.get(&target).map_or(&[][..], Vec::as_slice);
-            estimate_target(request.frames, target, sources, external, request.options, flows, fusion)
+            estimate_target(request.frames, &poses, target, sources, external, request.options, flows, fusion)
         })
         .collect()
 }
 
+#[allow(clippy::too_many_arguments)]
 fn estimate_target(
     frames: &[Frame],
+    poses: &[Pose],
     target: usize,
     sources: Sources,
     external: &[ExternalProposal],
@@ -308,7 +336,7 @@ fn estimate_target(
     let mut results = Vec::new();
     for (source, direction) in sources.back.iter().map(|&s| (s, Direction::Back)).chain(sources.fwd.iter().map(|&s| (s, Direction::Fwd))) {
         let sf = &frames[source];
-        let t_ts_initial = relative_pose(&tf.c2w, &sf.c2w);
+        let t_ts_initial = relative_pose(&poses[target], &poses[source]);
         let prior = PosePrior { k_target: tf.intrinsics, k_source: sf.intrinsics, t_ts: t_ts_initial };
         let clock = Instant::now();
         let flow = flows.flow(frames, target, source, &prior)?;
@@ -329,7 +357,7 @@ fn estimate_target(
         results.push(SourceResult {
             index: source,
             direction,
-            baseline_m: (centre(&sf.c2w) - centre(&tf.c2w)).norm(),
+            baseline_m: (centre(&poses[source]) - centre(&poses[target])).norm(),
             t_ts_initial,
             t_ts,
             refinement,

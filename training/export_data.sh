@@ -18,9 +18,12 @@
 # "Pose refinement with a rotation prior"), as `bench fusion` does.
 # SOURCES_PER_SIDE: the pipeline's `sources_per_side` (2: the second source on a side is
 # the nearest frame past the first beyond 2 T, filling up to 4 flow slots).
+# POSE_SMOOTHING: the pipeline's `pose_smoothing` (half-width in frames of the poses'
+# temporal smoothing, README "Smoothed camera poses"; 0: the poses as given).
 # Environment: FLOWDEPTH_BIN (default: target/release/flowdepth), DATA (default
 # FLOWDEPTH_DATA, else ../shared/data),
-# SEED (1), SYNTHETIC (600 samples), DRAWS (2), AT_MAX (0), SOURCES_PER_SIDE (1), THREADS (2).
+# SEED (1), SYNTHETIC (600 samples), DRAWS (2), AT_MAX (0), SOURCES_PER_SIDE (1), POSE_SMOOTHING (8),
+# THREADS (2).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
@@ -32,6 +35,7 @@ which="${1:-train}"
 draws="${DRAWS:-2}"
 at_max="${AT_MAX:-0}"
 per_side="${SOURCES_PER_SIDE:-1}"
+smoothing="${POSE_SMOOTHING:-8}"
 repeat() { for _ in $(seq "$draws"); do printf -- '--source\n%s\n' "$@"; done; }
 case "$which" in
     train)
@@ -39,13 +43,15 @@ case "$which" in
         mapfile -t real < <(repeat "seven_scenes:$data/seven_scenes/redkitchen:0..200" \
             "icl_nuim:$data/icl_nuim_augmented/livingroom1_clean_micro:0..150")
         "$bin" export-fusion-data --out "$out" "${real[@]}" --source "synthetic:${SYNTHETIC:-600}" \
-            --pose-noise 1,0.05 --pose-noise-at-max "$at_max" --rotation-prior-deg 1 --sources-per-side "$per_side" --seed "$seed" --threads "$threads"
+            --pose-noise 1,0.05 --pose-noise-at-max "$at_max" --rotation-prior-deg 1 --sources-per-side "$per_side" \
+            --pose-smoothing "$smoothing" --seed "$seed" --threads "$threads"
         ;;
     heldout)
         out="${2:-$root/out/fusion-data/heldout}"
         "$bin" export-fusion-data --out "$out" \
             --source "seven_scenes:$data/seven_scenes/redkitchen:200..300:5" \
-            --pose-noise 1,0.05 --rotation-prior-deg 1 --sources-per-side "$per_side" --seed "$((seed + 100))" --threads "$threads"
+            --pose-noise 1,0.05 --rotation-prior-deg 1 --sources-per-side "$per_side" \
+            --pose-smoothing "$smoothing" --seed "$((seed + 100))" --threads "$threads"
         ;;
     *)
         echo "usage: $0 train|heldout [OUT]" >&2
@@ -54,9 +60,9 @@ case "$which" in
 esac
 # Provenance of the export: the binary and the source tree it was built from (the commit,
 # whether the tree differed from it, and a fingerprint of the working tree's src/).
-/usr/bin/env python3 - "$out" "$bin" "$which" "$seed" "${SYNTHETIC:-600}" "$draws" "$at_max" "$per_side" <<'PY'
+/usr/bin/env python3 - "$out" "$bin" "$which" "$seed" "${SYNTHETIC:-600}" "$draws" "$at_max" "$per_side" "$smoothing" <<'PY'
 import datetime, hashlib, json, os, subprocess, sys
-out, binary, which, seed, synthetic, draws, at_max, per_side = sys.argv[1:]
+out, binary, which, seed, synthetic, draws, at_max, per_side, smoothing = sys.argv[1:]
 def git(*a):
     try:
         return subprocess.run(["git", *a], capture_output=True, text=True, check=True).stdout.strip()
@@ -80,6 +86,7 @@ for s in index["samples"]:
 info = {"which": which, "seed": int(seed), "synthetic": int(synthetic) if which == "train" else 0,
         "draws": int(draws) if which == "train" else 1,
         "pose_noise_at_max": float(at_max) if which == "train" else 0.0, "sources_per_side": int(per_side),
+        "pose_smoothing": int(smoothing),
         "samples": counts, "binary": os.path.abspath(binary), "binary_sha256": sha(binary),
         "binary_mtime": datetime.datetime.fromtimestamp(os.path.getmtime(binary)).isoformat(timespec="seconds"),
         "built_from_commit": os.environ.get("FLOWDEPTH_COMMIT"),

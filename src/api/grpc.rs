@@ -109,6 +109,7 @@ pub fn options(o: Option<pb::Options>) -> Result<(Options, FlowChoice, OutputSpe
             pb::ScenePreset::Indoor => ScenePreset::Indoor,
         },
         sources_per_side: o.sources_per_side.map_or(Options::default().sources_per_side, |n| n as usize),
+        pose_smoothing: o.pose_smoothing.map_or(Options::default().pose_smoothing, |n| n as usize),
         sigma: o.sigma,
         refine: o.refine.unwrap_or(true),
         refine_options: RefineOptions {

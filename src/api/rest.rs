@@ -79,6 +79,10 @@ pub struct OptionsDoc {
     /// Sources per side: 1 (the paper, default) or 2 (the second beyond 2 T; it only takes
     /// proposal slots that external proposals leave free).
     pub sources_per_side: Option<usize>,
+    /// Half-width in frames of the camera poses' temporal smoothing before source
+    /// selection (default 8; 0: the poses as given). The frames must be a steadily sampled
+    /// video.
+    pub pose_smoothing: Option<usize>,
     /// Confidence scale in pixels at the target's width; default 20 * width / 1242.
     pub sigma: Option<f64>,
     /// Refine each relative pose (default true).

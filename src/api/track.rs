@@ -10,7 +10,6 @@ use super::Limits;
 use super::convert::{EncodedTarget, FlowChoice, FrameInput, OutputSpec, decode_frame, encode_results};
 use super::metrics::Metrics;
 use super::service::Engine;
-use crate::camera::centre;
 use crate::error::{Error, Result};
 use crate::pipeline::{self, Frame, Options, Request, TargetResult};
 
@@ -126,7 +125,7 @@ impl TrackWindow {
         self.frames.make_contiguous();
         let frames = self.frames.as_slices().0;
         let target = frames.len() - 1;
-        let centres: Vec<_> = frames.iter().map(|f| centre(&f.c2w)).collect();
+        let centres = self.options.centres(frames);
         let threshold = self.options.threshold_m();
         if self.options.sources(&centres, target).is_empty() {
             let farthest = centres.iter().map(|c| (c - centres[target]).norm()).fold(0.0f64, f64::max);

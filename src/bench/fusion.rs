@@ -45,7 +45,7 @@ use crate::fusion::classical::ClassicalFusion;
 use crate::fusion::onnx::OnnxFusion;
 use crate::fusion::{BestProposal, Fusion, Fusions, FusionMode};
 use crate::grid::{FlowField, Grid, ScalarMap};
-use crate::pipeline::{ExternalProposal, Frame, Options};
+use crate::pipeline::{DEFAULT_POSE_SMOOTHING, ExternalProposal, Frame, Options};
 use crate::proposal::Proposal;
 use crate::refine::RefineOptions;
 
@@ -124,6 +124,8 @@ pub struct Settings {
     pub step: usize,
     /// The pipeline's `sources_per_side`.
     pub sources_per_side: usize,
+    /// The pipeline's `pose_smoothing`.
+    pub pose_smoothing: usize,
     pub split: Split,
     /// Built-in flow preset of the proposals.
     pub preset: Preset,
@@ -181,6 +183,7 @@ fn evaluate(sequence: &Sequence, first: usize, settings: &Settings, flow: &dyn F
             let options = Options {
                 scene: sequence.scene,
                 sources_per_side: settings.sources_per_side,
+                pose_smoothing: settings.pose_smoothing,
                 refine,
                 refine_options,
                 fusion: Some(FusionMode::None),
@@ -270,6 +273,12 @@ pub fn run(data_root: &Path, network: Option<&OnnxFusion>, settings: &Settings) 
     let step = settings.step;
     // What differs from the defaults, for the headings.
     let mut changed = if settings.sources_per_side == 1 { String::new() } else { format!("; {} sources per side", settings.sources_per_side) };
+    if settings.pose_smoothing != DEFAULT_POSE_SMOOTHING {
+        let _ = match settings.pose_smoothing {
+            0 => write!(changed, "; camera poses as given"),
+            k => write!(changed, "; camera poses smoothed over {k} frames each way"),
+        };
+    }
     if settings.preset != Preset::Medium {
         let _ = write!(changed, "; built-in flow preset {}", settings.preset.name());
     }

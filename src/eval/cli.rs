@@ -13,7 +13,7 @@ use crate::api::config::{FlowArgs, FlowBackend, FusionArgs, parse_enum};
 use crate::error::{Error, Result};
 use crate::flow::FlowProvider;
 use crate::fusion::{FusionMode, Fusions};
-use crate::pipeline::{Options, ScaleFrom};
+use crate::pipeline::{DEFAULT_POSE_SMOOTHING, Options, ScaleFrom};
 use crate::refine::RefineOptions;
 
 /// `flowdepth eval [merge]`: everything the CLI's `Eval` variant holds.
@@ -104,6 +104,10 @@ pub struct EvalArgs {
     /// reach it).
     #[arg(long, env = "FLOWDEPTH_EVAL_SOURCES_PER_SIDE", default_value_t = 1)]
     pub sources_per_side: usize,
+    /// Half-width in frames of the camera poses' temporal smoothing (0: the poses as
+    /// given; README "Smoothed camera poses"), over the target's --context.
+    #[arg(long, env = "FLOWDEPTH_EVAL_POSE_SMOOTHING", default_value_t = DEFAULT_POSE_SMOOTHING)]
+    pub pose_smoothing: usize,
     /// Where the fused depth's metric scale comes from: `fusion` (its own) or `poses` (the
     /// flow proposals', i.e. the poses' translations; README "Metric scale from the poses").
     #[arg(long, env = "FLOWDEPTH_EVAL_SCALE_FROM", default_value = "fusion", value_parser = parse_enum::<ScaleFrom>)]
@@ -157,6 +161,7 @@ impl EvalArgs {
         let options = Options {
             min_baseline_m: self.min_baseline,
             sources_per_side: self.sources_per_side,
+            pose_smoothing: self.pose_smoothing,
             sigma: self.sigma,
             refine: !self.no_refine,
             refine_options,

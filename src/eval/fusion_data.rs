@@ -130,6 +130,8 @@ pub struct ExportSettings<'a> {
     pub refine: Option<RefineOptions>,
     /// The pipeline's `sources_per_side`.
     pub sources_per_side: usize,
+    /// The pipeline's `pose_smoothing`.
+    pub pose_smoothing: usize,
 }
 
 impl ExportSettings<'_> {
@@ -144,6 +146,7 @@ impl ExportSettings<'_> {
         Options {
             scene,
             sources_per_side: self.sources_per_side,
+            pose_smoothing: self.pose_smoothing,
             refine: self.refine.is_some(),
             refine_options: self.refine.unwrap_or_default(),
             fusion: Some(FusionMode::None),
@@ -162,8 +165,7 @@ pub(crate) fn estimate_one(
     fusions: &Fusions,
     external: Vec<ExternalProposal>,
 ) -> Result<Option<TargetResult>> {
-    let centres: Vec<_> = frames.iter().map(|f| centre(&f.c2w)).collect();
-    if options.sources(&centres, t).is_empty() {
+    if options.sources(&options.centres(frames), t).is_empty() {
         return Ok(None);
     }
     let external = BTreeMap::from([(t, external)]);

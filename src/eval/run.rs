@@ -32,6 +32,7 @@ use crate::fusion::Fusions;
 use crate::grid::{RgbImage, ScalarMap};
 use crate::io::npy::write_npy_map;
 use crate::pipeline::{self, Frame, Options, Request, ms_since};
+use crate::trajectory::smooth_poses;
 
 /// A dataset layout `flowdepth eval` reads (see [`datasets`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -446,6 +447,8 @@ impl Runner<'_> {
         let noisy = config.pose_noise != PoseNoise::NONE;
         let poses: Vec<Pose> =
             (lo..hi).map(|j| if j == i || !noisy { seq.frames[j].c2w } else { config.pose_noise.apply(&seq.frames[j].c2w, false, &mut rng) }).collect();
+        // Smoothed over the context, since the window below holds only the chosen frames.
+        let poses = smooth_poses(&poses, config.options.pose_smoothing);
         let centres: Vec<_> = poses.iter().map(centre).collect();
         let sources = config.options.sources(&centres, i - lo);
         if sources.is_empty() {
@@ -469,7 +472,8 @@ impl Runner<'_> {
         row.timing_ms.load = ms_since(clock);
         let clock = Instant::now();
         let external = BTreeMap::new();
-        let request = Request { frames: &window, targets: Some(&[target_in_window]), options: &config.options, external: &external };
+        let options = Options { pose_smoothing: 0, ..config.options };
+        let request = Request { frames: &window, targets: Some(&[target_in_window]), options: &options, external: &external };
         let result = pipeline::estimate(&request, self.flows, self.fusions)?.remove(0);
         row.timing_ms.pipeline = ms_since(clock);
         let t = result.timings;
