@@ -61,9 +61,9 @@ pub struct Options {
     pub scale_from: ScaleFrom,
 }
 
-/// The default `pose_smoothing`: a line through 17 frames, about half a second of video
-/// at 30 fps (README "Smoothed camera poses").
-pub const DEFAULT_POSE_SMOOTHING: usize = 8;
+/// The default `pose_smoothing`: the poses as given (the shipped fusion network was trained
+/// on proposals from unsmoothed poses; README "Smoothed camera poses").
+pub const DEFAULT_POSE_SMOOTHING: usize = 0;
 /// The largest `pose_smoothing` accepted.
 pub const MAX_POSE_SMOOTHING: usize = 1000;
 

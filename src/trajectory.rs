@@ -85,7 +85,11 @@ mod tests {
         let rms = |p: &[Pose]| (p.iter().zip(&truth).map(|(p, t)| (centre(p) - t).norm_squared()).sum::<f64>() / truth.len() as f64).sqrt();
         let (before, after) = (rms(&poses(&noisy)), rms(&smooth_poses(&poses(&noisy), 8)));
         assert!(after < 0.4 * before, "rms error {before} -> {after}");
-        // Without noise, the line's error on the curve is small: about k^2 r w^2 / 6.
-        assert!(rms(&smooth_poses(&poses(&truth), 8)) < 1e-3);
+        // Without noise the line cuts the curve's corner: inside the window by the mean of
+        // r (w s)^2 / 2 over s = -k..k, r w^2 k (k + 1) / 6 = 1.2 mm; more at its ends.
+        let clean = smooth_poses(&poses(&truth), 8);
+        let inside = (8..192).map(|i| (centre(&clean[i]) - truth[i]).norm()).fold(0.0, f64::max);
+        assert!((inside - 1.2e-3).abs() < 1e-4, "{inside}");
+        assert!(rms(&clean) < 3e-3, "{}", rms(&clean));
     }
 }

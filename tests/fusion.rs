@@ -6,6 +6,8 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use flowdepth::Error;
+use flowdepth::camera::{relative_pose, rotation_error_deg};
+use flowdepth::eval::fusion_data::{PoseNoise, perturb_frames};
 use flowdepth::flow::builtin::{BuiltinFlow, Preset};
 use flowdepth::fusion::classical::ClassicalFusion;
 use flowdepth::fusion::onnx::{OnnxFusion, OnnxFusionOptions};
@@ -166,6 +168,46 @@ fn a_target_s_proposals_are_brought_to_one_scale() {
     let request = Request { frames: &frames, targets: Some(&[2]), options: &opts, external: &BTreeMap::new() };
     let r = estimate(&request, &BuiltinFlow::new(Preset::Fast), &Fusions::new(None)).unwrap().remove(0);
     assert!(r.sources.iter().all(|s| s.t_ts == s.t_ts_initial));
+}
+
+#[test]
+fn smoothed_poses_undo_most_of_independent_pose_noise() {
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let (frames, _) = flowdepth::eval::fusion_data::synthetic_sequence(&mut rng, ScenePreset::Indoor, 160, 120, 25);
+    let noise = PoseNoise { rotation_deg: 1.0, translation_m: 0.05 };
+    let target = 12;
+    let exact_baseline = |i: usize| (frames[i].c2w.translation.vector - frames[target].c2w.translation.vector).norm();
+    // Over 20 draws of the benches' noise (every frame but the target moved by exactly
+    // 1 deg / 5 cm): the chosen sources' baselines against the exact ones, and the poses'
+    // rotation errors.
+    let (mut baseline_error, mut rotation_error) = ([0.0; 2], [0.0; 2]);
+    for _ in 0..20 {
+        let noisy = perturb_frames(&frames, target, &noise, true, &mut rng);
+        for (k, pose_smoothing) in [0, 8].into_iter().enumerate() {
+            let opts = Options { pose_smoothing, ..options(FusionMode::None) };
+            let poses = opts.poses(&noisy);
+            let centres = opts.centres(&noisy);
+            for s in opts.sources(&centres, target).frames() {
+                baseline_error[k] += ((centres[s] - centres[target]).norm() / exact_baseline(s)).ln().abs();
+            }
+            rotation_error[k] += poses.iter().zip(&frames).map(|(p, f)| rotation_error_deg(p, &f.c2w)).sum::<f64>();
+        }
+    }
+    assert!(baseline_error[1] < 0.4 * baseline_error[0], "summed |ln(seen / exact baseline)|: {baseline_error:?}");
+    assert!(rotation_error[1] < 0.5 * rotation_error[0], "summed rotation errors, degrees: {rotation_error:?}");
+    // The pipeline chooses and triangulates with the smoothed poses.
+    let noisy = perturb_frames(&frames, target, &noise, true, &mut rng);
+    let opts = Options { refine: false, pose_smoothing: 8, ..options(FusionMode::None) };
+    let request = Request { frames: &noisy, targets: Some(&[target]), options: &opts, external: &BTreeMap::new() };
+    let r = estimate(&request, &BuiltinFlow::new(Preset::Fast), &Fusions::new(None)).unwrap().remove(0);
+    let poses = opts.poses(&noisy);
+    assert_eq!(r.sources.len(), 2);
+    for s in &r.sources {
+        assert_eq!(s.t_ts_initial, relative_pose(&poses[target], &poses[s.index]));
+        assert_ne!(s.t_ts_initial, relative_pose(&noisy[target].c2w, &noisy[s.index].c2w));
+    }
+    let e = Options { pose_smoothing: 1001, ..opts }.validate().unwrap_err().to_string();
+    assert!(e.contains("options.pose_smoothing: must be at most 1000 frames, got 1001"), "{e}");
 }
 
 /// What the test models compute from slot 0's depth `depth` (`w` x `h`) at network

@@ -22,7 +22,7 @@
 # temporal smoothing, README "Smoothed camera poses"; 0: the poses as given).
 # Environment: FLOWDEPTH_BIN (default: target/release/flowdepth), DATA (default
 # FLOWDEPTH_DATA, else ../shared/data),
-# SEED (1), SYNTHETIC (600 samples), DRAWS (2), AT_MAX (0), SOURCES_PER_SIDE (1), POSE_SMOOTHING (8),
+# SEED (1), SYNTHETIC (600 samples), DRAWS (2), AT_MAX (0), SOURCES_PER_SIDE (1), POSE_SMOOTHING (0),
 # THREADS (2).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -35,7 +35,7 @@ which="${1:-train}"
 draws="${DRAWS:-2}"
 at_max="${AT_MAX:-0}"
 per_side="${SOURCES_PER_SIDE:-1}"
-smoothing="${POSE_SMOOTHING:-8}"
+smoothing="${POSE_SMOOTHING:-0}"
 repeat() { for _ in $(seq "$draws"); do printf -- '--source\n%s\n' "$@"; done; }
 case "$which" in
     train)

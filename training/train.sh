@@ -8,7 +8,7 @@
 # Needs: training/setup.sh (Debian python3-torch etc.; run here, idempotent) and
 # scripts/setup (.venv with onnxruntime, the ONNX Runtime library for flowdepth).
 # Environment: SEED (1), STEPS (30000), FUSION_DATA (out/fusion-data: generated data and
-# run folders, never in the repository), THREADS (2), SOURCES_PER_SIDE (1; for export_data.sh and bench fusion), POSE_SMOOTHING (8; for
+# run folders, never in the repository), THREADS (2), SOURCES_PER_SIDE (1; for export_data.sh and bench fusion), POSE_SMOOTHING (0; for
 # export_data.sh), and which flowdepth makes the data:
 # FLOWDEPTH_REV (default HEAD): that commit, extracted with `git archive` (read-only; the
 # working tree's uncommitted changes do not leak in) under $FUSION_DATA/src/<commit> and
@@ -32,7 +32,7 @@ invocation="SEED=$seed STEPS=$steps"
 [ "$threads" != 2 ] && invocation="$invocation THREADS=$threads"
 per_side="${SOURCES_PER_SIDE:-1}"
 [ "$per_side" != 1 ] && invocation="$invocation SOURCES_PER_SIDE=$per_side"
-[ "${POSE_SMOOTHING:-8}" != 8 ] && invocation="$invocation POSE_SMOOTHING=$POSE_SMOOTHING"
+[ "${POSE_SMOOTHING:-0}" != 0 ] && invocation="$invocation POSE_SMOOTHING=$POSE_SMOOTHING"
 [ -n "${FUSION_DATA:-}" ] && invocation="$invocation FUSION_DATA=$FUSION_DATA"
 if [ -n "${FLOWDEPTH_BIN:-}" ]; then
     invocation="$invocation FLOWDEPTH_BIN=$FLOWDEPTH_BIN"
@@ -66,7 +66,7 @@ fi
 # them only oversubscribes the 2 cores).
 OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS="$threads" /usr/bin/python3 training/train_fusion.py \
     --data "$data/train" --out models --run "$run" --steps "$steps" --seed "$seed" --threads "$threads" \
-    --data-command "SEED=$seed training/export_data.sh train (flowdepth export-fusion-data, SYNTHETIC=${SYNTHETIC:-600}, DRAWS=${DRAWS:-2}, AT_MAX=${AT_MAX:-0}, SOURCES_PER_SIDE=${SOURCES_PER_SIDE:-1}, POSE_SMOOTHING=${POSE_SMOOTHING:-8})" \
+    --data-command "SEED=$seed training/export_data.sh train (flowdepth export-fusion-data, SYNTHETIC=${SYNTHETIC:-600}, DRAWS=${DRAWS:-2}, AT_MAX=${AT_MAX:-0}, SOURCES_PER_SIDE=${SOURCES_PER_SIDE:-1}, POSE_SMOOTHING=${POSE_SMOOTHING:-0})" \
     --train-command "$invocation"
 .venv/bin/python training/check_onnx.py models/fusion.onnx --reference "$run/reference.npz" --latency --threads "$threads" --json "$run/check.json"
 .venv/bin/python training/probe_rust.py "$FLOWDEPTH_BIN" --model models/fusion.onnx | tee "$run/probe.json"

@@ -80,8 +80,8 @@ pub struct OptionsDoc {
     /// proposal slots that external proposals leave free).
     pub sources_per_side: Option<usize>,
     /// Half-width in frames of the camera poses' temporal smoothing before source
-    /// selection (default 8; 0: the poses as given). The frames must be a steadily sampled
-    /// video.
+    /// selection (default 0: the poses as given; 8: a line through 17 frames). The frames
+    /// must be a steadily sampled video.
     pub pose_smoothing: Option<usize>,
     /// Confidence scale in pixels at the target's width; default 20 * width / 1242.
     pub sigma: Option<f64>,

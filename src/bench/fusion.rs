@@ -274,10 +274,7 @@ pub fn run(data_root: &Path, network: Option<&OnnxFusion>, settings: &Settings) 
     // What differs from the defaults, for the headings.
     let mut changed = if settings.sources_per_side == 1 { String::new() } else { format!("; {} sources per side", settings.sources_per_side) };
     if settings.pose_smoothing != DEFAULT_POSE_SMOOTHING {
-        let _ = match settings.pose_smoothing {
-            0 => write!(changed, "; camera poses as given"),
-            k => write!(changed, "; camera poses smoothed over {k} frames each way"),
-        };
+        let _ = write!(changed, "; camera poses smoothed over {} frames each way", settings.pose_smoothing);
     }
     if settings.preset != Preset::Medium {
         let _ = write!(changed, "; built-in flow preset {}", settings.preset.name());

@@ -306,7 +306,7 @@ mod tests {
     #[test]
     fn at_max_share_picks_targets_and_draws_nothing_when_zero() {
         let flows = crate::flow::builtin::BuiltinFlow::new(crate::flow::builtin::Preset::Fast);
-        let settings = |at_max_share| ExportSettings { flows: &flows, noise: PoseNoise::NONE, at_max_share, seed: 0, refine: None, sources_per_side: 1 };
+        let settings = |at_max_share| ExportSettings { flows: &flows, noise: PoseNoise::NONE, at_max_share, seed: 0, refine: None, sources_per_side: 1, pose_smoothing: 0 };
         let (mut a, b) = (ChaCha8Rng::seed_from_u64(3), ChaCha8Rng::seed_from_u64(3));
         assert!(!settings(0.0).draw_at_max(&mut a));
         assert_eq!(a, b, "share 0 must leave the random stream of older exports unchanged");
