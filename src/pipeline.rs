@@ -240,7 +240,7 @@ pub fn validate_window(frames: &[Frame]) -> Result<()> {
 
 /// The sources of each target (default targets: every frame that has a source) among the
 /// window's `poses` ([`Options::poses`]), or an error naming a target without one.
-pub fn plan(frames: &[Frame], poses: &[Pose], targets: Option<&[usize]>, options: &Options) -> Result<Vec<(usize, Sources)>> {
+fn plan(frames: &[Frame], poses: &[Pose], targets: Option<&[usize]>, options: &Options) -> Result<Vec<(usize, Sources)>> {
     let centres: Vec<_> = poses.iter().map(centre).collect();
     let threshold = options.threshold_m();
     let Some(targets) = targets else {

@@ -19,6 +19,9 @@ use crate::camera::{Pose, centre};
 /// frames within `half_width` (fewer at the window's ends); `half_width` 0 returns them
 /// unchanged. Rotations are fitted in the tangent space at the frame's own rotation.
 pub fn smooth_poses(poses: &[Pose], half_width: usize) -> Vec<Pose> {
+    if half_width == 0 {
+        return poses.to_vec();
+    }
     poses
         .iter()
         .enumerate()
@@ -71,6 +74,8 @@ mod tests {
                 assert!(rotation_error_deg(a, b) < 1e-9, "k = {k}");
             }
         }
+        // 0 leaves every bit as it was (the default pipeline's outputs do not move).
+        assert_eq!(smooth_poses(&p, 0), p);
         // One frame, or none, has nothing to fit.
         assert_eq!(smooth_poses(&p[..1], 5)[0].translation, p[0].translation);
         assert!(smooth_poses(&[], 5).is_empty());
