@@ -214,7 +214,10 @@ fn main() -> ExitCode {
         }
         Command::ExportFusionData { out, sources, pose_noise, pose_noise_at_max, rotation_prior_deg, no_align_scales, sources_per_side, pose_smoothing, seed, flow } => {
             let refine = RefineOptions { rotation_prior_deg, align_scales: !no_align_scales, ..RefineOptions::default() };
-            refine.validate().and_then(|()| flow.estimator(threads)).and_then(|e| export_fusion_data(&out, &sources, pose_noise, pose_noise_at_max, refine, (sources_per_side, pose_smoothing), seed, &e))
+            refine.validate().and_then(|()| flow.estimator(threads)).and_then(|flows| {
+                let settings = ExportSettings { flows: &flows, noise: pose_noise, at_max_share: pose_noise_at_max, seed, refine: Some(refine), sources_per_side, pose_smoothing };
+                export_fusion_data(&out, &sources, &settings)
+            })
         }
         Command::Serve(args) => flowdepth::api::serve(args, threads),
         Command::Eval(cli) => flowdepth::eval::cli::main(&cli, threads),
@@ -278,17 +281,7 @@ fn parse_share(s: &str) -> Result<f64, String> {
     s.trim().parse::<f64>().ok().filter(|v| (0.0..=1.0).contains(v)).ok_or_else(|| format!("{s:?} is not a number from 0 to 1"))
 }
 
-#[allow(clippy::too_many_arguments)]
-fn export_fusion_data(
-    out: &Path,
-    specs: &[String],
-    noise: PoseNoise,
-    at_max_share: f64,
-    refine: RefineOptions,
-    (sources_per_side, pose_smoothing): (usize, usize),
-    seed: u64,
-    flows: &dyn FlowProvider,
-) -> flowdepth::Result<()> {
+fn export_fusion_data(out: &Path, specs: &[String], settings: &ExportSettings) -> flowdepth::Result<()> {
     let bad = |spec: &str, why: &str| Error::invalid("--source", format!("{spec:?}: {why}"));
     let range = |spec: &str, r: &str| match Selection::parse_frames(r) {
         Ok(Selection::Frames { start, end }) => Ok(start..end),
@@ -324,8 +317,7 @@ fn export_fusion_data(
         .map(|(label, sequence, targets)| ExportSource::Sequence { label, sequence, targets: targets.clone() })
         .collect();
     sources.extend(synthetic.into_iter().map(|count| ExportSource::Synthetic { count }));
-    let settings = ExportSettings { flows, noise, at_max_share, seed, refine: Some(refine), sources_per_side, pose_smoothing };
-    let n = fusion_data::export(out, &sources, &settings)?;
+    let n = fusion_data::export(out, &sources, settings)?;
     println!("wrote {n} samples to {}", out.display());
     Ok(())
 }
