@@ -190,7 +190,7 @@ fn export_sequence(out: &Path, id: &str, label: &str, sequence: &Sequence, targe
         let id = format!("{id}_{}", frame.name);
         let meta = serde_json::json!({
             "source": label, "frame": frame.name, "pose_noise": settings.noise, "pose_noise_at_max": at_max, "refine_options": settings.refine,
-            "slot_baselines_m": slot_baselines_m(&result),
+            "slot_baselines_m": result.flow_baselines_m,
             "sources": result.sources.iter().map(|s| serde_json::json!({
                 "frame": frames[s.index].name, "baseline_m": s.baseline_m,
                 "baseline_exact_m": (centre(&frames[s.index].c2w) - centre(&frame.c2w)).norm(),
@@ -201,14 +201,6 @@ fn export_sequence(out: &Path, id: &str, label: &str, sequence: &Sequence, targe
         index.samples.push(IndexEntry { id, source: label.into(), width: frame.image.width, height: frame.image.height, slots_used: result.slots.len() });
     }
     Ok(())
-}
-
-/// The baselines (m, from the poses the pipeline saw) of a result's flow slots, in slot
-/// order: the slots hold the flow proposals by increasing baseline.
-fn slot_baselines_m(result: &TargetResult) -> Vec<f64> {
-    let mut baselines: Vec<f64> = result.sources.iter().map(|s| s.baseline_m).collect();
-    baselines.sort_by(f64::total_cmp);
-    baselines
 }
 
 /// A synthetic sequence: a street or a room, the camera moving through it (forward for
@@ -265,7 +257,7 @@ fn export_synthetic(out: &Path, id: &str, count: usize, settings: &ExportSetting
         let options = settings.options(setting);
         let Some(result) = estimate_one(&noisy, t, &options, settings.flows, &fusions, Vec::new())? else { continue };
         let id = format!("{id}_{n:05}");
-        let meta = serde_json::json!({"source": "synthetic", "setting": setting, "pose_noise": settings.noise, "pose_noise_at_max": at_max, "refine_options": settings.refine, "sources": result.sources.len(), "slot_baselines_m": slot_baselines_m(&result)});
+        let meta = serde_json::json!({"source": "synthetic", "setting": setting, "pose_noise": settings.noise, "pose_noise_at_max": at_max, "refine_options": settings.refine, "sources": result.sources.len(), "slot_baselines_m": result.flow_baselines_m});
         write_sample(out, &id, &frames[t], &depths[t], &result, &meta)?;
         index.samples.push(IndexEntry { id, source: "synthetic".into(), width: w, height: h, slots_used: result.slots.len() });
     }
