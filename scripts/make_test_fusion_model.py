@@ -18,12 +18,6 @@ cropping and bilinear resizing that the Rust side does around the model.
                         fused depth is s x slot 0 (reduced) instead of slot 0 alone:
                         it shows that ln s arrives
     fusion_log_s.json
-    fusion_baselines.onnx
-                        four inputs: those three and baselines 1x4 (per slot b / s,
-                        sidecar `inputs.baselines`); log_depth = proposals[:, 0:1] + log_s
-                        + baselines[:, 0], log_scale = ln(0.05) + baselines[:, 1]: slot 0's
-                        and slot 1's baselines show in the depth and the confidence
-    fusion_baselines.json
 
 Uses the PyPI `onnx` package only. Deterministic: the same bytes on every run.
 """
@@ -40,7 +34,7 @@ OPSET = 17
 IR_VERSION = 8
 
 
-def model(depth_output, with_log_s=False, with_baselines=False):
+def model(depth_output, with_log_s=False):
     rgb = helper.make_tensor_value_info("rgb", TensorProto.FLOAT, [1, 3, "height", "width"])
     proposals = helper.make_tensor_value_info("proposals", TensorProto.FLOAT, [1, 8, "height", "width"])
     inputs = [rgb, proposals]
@@ -55,13 +49,11 @@ def model(depth_output, with_log_s=False, with_baselines=False):
         floats("zero", [0.0]), floats("lnb", [math.log(0.05)]),
     ]
     slot0 = "slot0" if with_log_s else depth_output
-    with_s = "with_s" if with_baselines else depth_output
-    log_scale = "log_scale0" if with_baselines else "log_scale"
     nodes = [
         helper.make_node("Slice", ["proposals", "s0", "e0", "axis"], [slot0]),
         helper.make_node("Slice", ["proposals", "s1", "e1", "axis"], ["conf0"]),
         helper.make_node("Mul", ["conf0", "zero"], ["zeros"]),
-        helper.make_node("Add", ["zeros", "lnb"], [log_scale]),
+        helper.make_node("Add", ["zeros", "lnb"], ["log_scale"]),
     ]
     if with_log_s:
         inputs.append(helper.make_tensor_value_info("log_s", TensorProto.FLOAT, [1, 1]))
@@ -69,17 +61,7 @@ def model(depth_output, with_log_s=False, with_baselines=False):
         init.append(ints4)
         nodes += [
             helper.make_node("Reshape", ["log_s", "shape4"], ["log_s4"]),
-            helper.make_node("Add", ["slot0", "log_s4"], [with_s]),
-        ]
-    if with_baselines:
-        inputs.append(helper.make_tensor_value_info("baselines", TensorProto.FLOAT, [1, 4]))
-        nodes += [
-            helper.make_node("Slice", ["baselines", "s0", "e0", "axis"], ["b0"]),
-            helper.make_node("Slice", ["baselines", "s1", "e1", "axis"], ["b1"]),
-            helper.make_node("Reshape", ["b0", "shape4"], ["b04"]),
-            helper.make_node("Reshape", ["b1", "shape4"], ["b14"]),
-            helper.make_node("Add", [with_s, "b04"], [depth_output]),
-            helper.make_node("Add", [log_scale, "b14"], ["log_scale"]),
+            helper.make_node("Add", ["slot0", "log_s4"], [depth_output]),
         ]
     graph = helper.make_graph(nodes, "fusion_test", inputs, outs, init)
     m = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="flowdepth-tests")
@@ -88,7 +70,7 @@ def model(depth_output, with_log_s=False, with_baselines=False):
     return m
 
 
-def sidecar(depth_output, with_log_s=False, with_baselines=False):
+def sidecar(depth_output, with_log_s=False):
     config = {
         "slots": 4,
         "downsample": 2,
@@ -100,19 +82,16 @@ def sidecar(depth_output, with_log_s=False, with_baselines=False):
     }
     if with_log_s:
         config["inputs"]["log_s"] = "log_s"
-    if with_baselines:
-        config["inputs"]["baselines"] = "baselines"
     return config
 
 
 def main():
     out = sys.argv[1]
     os.makedirs(out, exist_ok=True)
-    for name, output, with_log_s, with_baselines in [("fusion_slot0", "log_depth", False, False), ("fusion_wrong", "depth", False, False),
-                                                     ("fusion_log_s", "log_depth", True, False), ("fusion_baselines", "log_depth", True, True)]:
-        onnx.save(model(output, with_log_s, with_baselines), os.path.join(out, name + ".onnx"))
+    for name, output, with_log_s in [("fusion_slot0", "log_depth", False), ("fusion_wrong", "depth", False), ("fusion_log_s", "log_depth", True)]:
+        onnx.save(model(output, with_log_s), os.path.join(out, name + ".onnx"))
         with open(os.path.join(out, name + ".json"), "w") as f:
-            json.dump(sidecar(output, with_log_s, with_baselines), f, indent=1)
+            json.dump(sidecar(output, with_log_s), f, indent=1)
     print(out)
 
 

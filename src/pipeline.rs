@@ -211,8 +211,6 @@ pub struct TargetResult {
     pub fusion: FusionMode,
     /// The fusion input: flow proposals (by increasing baseline), then external ones.
     pub slots: Vec<Proposal>,
-    /// The baselines (m, from the poses the pipeline used) of the flow proposals among `slots`.
-    pub flow_baselines_m: Vec<f64>,
     pub sources: Vec<SourceResult>,
     /// Sigma used for the confidences, pixels.
     pub sigma: f64,
@@ -371,10 +369,10 @@ fn estimate_target(
     let mut by_baseline: Vec<(usize, Proposal)> = flow_slots.into_iter().enumerate().collect();
     by_baseline.sort_by(|a, b| results[a.0].baseline_m.total_cmp(&results[b.0].baseline_m));
     let (order, mut slots): (Vec<usize>, Vec<Proposal>) = by_baseline.into_iter().unzip();
-    let flow_baselines_m: Vec<f64> = order.iter().map(|&i| results[i].baseline_m).collect();
     if options.refine && options.refine_options.align_scales {
         let clock = Instant::now();
-        for (&i, factor) in order.iter().zip(align_scales(&mut slots, &flow_baselines_m)) {
+        let baselines: Vec<f64> = order.iter().map(|&i| results[i].baseline_m).collect();
+        for (&i, factor) in order.iter().zip(align_scales(&mut slots, &baselines)) {
             results[i].t_ts.translation.vector *= factor;
         }
         timings.refine_ms += ms_since(clock);
@@ -382,7 +380,7 @@ fn estimate_target(
     let flow_count = slots.len();
     slots.extend(external.iter().map(ExternalProposal::to_slot));
     let clock = Instant::now();
-    let Proposal { mut depth, confidence } = fusion.fuse(&tf.image, &slots, &flow_baselines_m)?;
+    let Proposal { mut depth, confidence } = fusion.fuse(&tf.image, &slots)?;
     let scale_factor = match options.scale_from {
         ScaleFrom::Fusion => None,
         ScaleFrom::Poses => factor_to_proposals(&depth, &slots[..flow_count]),
@@ -393,7 +391,7 @@ fn estimate_target(
     }
     timings.fusion_ms = ms_since(clock);
     timings.total_ms = ms_since(started);
-    Ok(TargetResult { index: target, depth, confidence, fusion: fusion.mode(), slots, flow_baselines_m, sources: results, sigma, scale_factor, timings })
+    Ok(TargetResult { index: target, depth, confidence, fusion: fusion.mode(), slots, sources: results, sigma, scale_factor, timings })
 }
 
 /// External proposals must have the target's size, depths finite and >= 0, confidences

@@ -59,8 +59,6 @@ fn slots_hold_flow_proposals_by_baseline_then_external_ones() {
         let valid = slot.depth.data.iter().filter(|&&d| d > 0.0).count() as f64 / slot.depth.len() as f64;
         assert_eq!(valid, source.valid_fraction);
     }
-    // The fusion also gets the flow slots' baselines, in slot order.
-    assert_eq!(r.flow_baselines_m, by_baseline.iter().map(|s| s.baseline_m).collect::<Vec<_>>());
     assert_eq!(r.slots[2].confidence.data[5000], 0.8);
     // Without a confidence map: the documented default where there is depth.
     let i = gt.data.iter().position(|&d| d > 0.0).unwrap();
@@ -244,7 +242,7 @@ fn onnx_fusion_follows_the_tensor_contract() {
         let depth: Vec<f32> = (0..w * h).map(|i| 2f32.powf((i % w) as f32 / 8.0)).collect();
         let slot0 = Proposal { depth: Grid::from_vec(w, h, depth.clone()).unwrap(), confidence: Grid::filled(w, h, 1.0) };
         let slot1 = Proposal { depth: Grid::filled(w, h, 50.0), confidence: Grid::filled(w, h, 0.3) };
-        let fused = net.fuse(&image, &[slot0.clone(), slot1], &[]).unwrap();
+        let fused = net.fuse(&image, &[slot0.clone(), slot1]).unwrap();
         // The prediction: the network returns slot 0's reduced ln d - ln s; the Rust side adds
         // ln s back, so D = exp(bilinear(block mean of ln d)) whatever s is.
         let expected = block_mean_log_upsampled(&depth, w, h, 2);
@@ -256,10 +254,10 @@ fn onnx_fusion_follows_the_tensor_contract() {
         let c = 1.0 - (-0.1f32 / 0.05).exp();
         assert!(fused.confidence.data.iter().all(|&x| (x - c).abs() < 1e-5));
         // No proposal at all: s = 1, log depth 0, so depth 1 everywhere.
-        let rgb_only = net.fuse(&image, &[], &[]).unwrap();
+        let rgb_only = net.fuse(&image, &[]).unwrap();
         assert!(rgb_only.depth.data.iter().all(|&d| (d - 1.0).abs() < 1e-6));
         // Five slots are too many.
-        let e = net.fuse(&image, &vec![slot0; 5], &[]).unwrap_err().to_string();
+        let e = net.fuse(&image, &vec![slot0; 5]).unwrap_err().to_string();
         assert!(e.contains("at most 4"), "{e}");
     }
 }
@@ -276,7 +274,7 @@ fn onnx_fusion_runs_at_the_resolution_asked_for() {
     for f in [1, 3] {
         let net = OnnxFusion::load(&test_model("fusion_slot0"), &OnnxFusionOptions { downsample: Some(f), ..Default::default() }).unwrap();
         assert_eq!(net.config().downsample, f);
-        let fused = net.fuse(&image, std::slice::from_ref(&slot0), &[]).unwrap();
+        let fused = net.fuse(&image, std::slice::from_ref(&slot0)).unwrap();
         let expected = block_mean_log_upsampled(&depth, w, h, f);
         for (i, (&got, e)) in fused.depth.data.iter().zip(&expected).enumerate() {
             let want = e.exp();
@@ -309,46 +307,14 @@ fn onnx_fusion_feeds_ln_s_to_models_that_take_it() {
     let slots = [slot0, slot1];
     let s = flowdepth::fusion::onnx::proposal_scale(&slots).unwrap();
     assert!(s > 2.0, "the test needs s far from 1, got {s}");
-    let fused = net.fuse(&image, &slots, &[]).unwrap();
+    let fused = net.fuse(&image, &slots).unwrap();
     let expected = block_mean_log_upsampled(&depth, w, h, 2);
     for (i, (&got, e)) in fused.depth.data.iter().zip(&expected).enumerate() {
         let want = s * e.exp();
         assert!((got - want).abs() <= 1e-4 * want, "pixel {i}: {got} vs {want} (s = {s})");
     }
     // Without proposals s = 1 and ln s = 0: depth 1.
-    assert!(net.fuse(&image, &[], &[]).unwrap().depth.data.iter().all(|&d| (d - 1.0).abs() < 1e-6));
-}
-
-/// A model with the optional input `baselines` (sidecar `inputs.baselines`) gets each flow
-/// slot's baseline over s and 0 for the other slots: the test model adds slot 0's b / s to
-/// its log-depth and slot 1's to its log-scale, so D = s exp(bilinear(block mean of ln d))
-/// exp(b_0 / s) and the confidence is 1 - exp(-tau / (0.05 exp(b_1 / s))).
-#[test]
-fn onnx_fusion_feeds_the_flow_slots_baselines_to_models_that_take_them() {
-    let net = OnnxFusion::load(&test_model("fusion_baselines"), &OnnxFusionOptions::default()).unwrap();
-    assert_eq!(net.config().inputs.baselines.as_deref(), Some("baselines"));
-    let (w, h) = (21, 13);
-    let image = Grid::filled(w, h, [10u8, 20, 30]);
-    let depth: Vec<f32> = (0..w * h).map(|i| 1.5 * 2f32.powf((i % w) as f32 / 6.0)).collect();
-    let slot0 = Proposal { depth: Grid::from_vec(w, h, depth.clone()).unwrap(), confidence: Grid::filled(w, h, 0.9) };
-    let slot1 = Proposal { depth: Grid::filled(w, h, 50.0), confidence: Grid::filled(w, h, 0.3) };
-    let slots = [slot0, slot1];
-    let s = flowdepth::fusion::onnx::proposal_scale(&slots).unwrap();
-    let expected = block_mean_log_upsampled(&depth, w, h, 2);
-    // Two flow slots; then slot 1 an external proposal (no baseline: 0).
-    for baselines in [vec![0.3, 0.7], vec![0.3]] {
-        let fused = net.fuse(&image, &slots, &baselines).unwrap();
-        let b = |k: usize| baselines.get(k).map_or(0.0, |&b| b as f32 / s);
-        for (i, (&got, e)) in fused.depth.data.iter().zip(&expected).enumerate() {
-            let want = s * (e + b(0)).exp();
-            assert!((got - want).abs() <= 1e-4 * want, "baselines {baselines:?}, pixel {i}: {got} vs {want} (s = {s})");
-        }
-        let c = 1.0 - (-0.1f32 / (0.05 * b(1).exp())).exp();
-        assert!(fused.confidence.data.iter().all(|&x| (x - c).abs() < 1e-5), "baselines {baselines:?}: confidence {} vs {c}", fused.confidence.data[0]);
-    }
-    // More baselines than slots is a caller's bug, reported as such.
-    let e = net.fuse(&image, &slots[..1], &[0.3, 0.7]).unwrap_err().to_string();
-    assert!(e.contains("2 flow baselines for 1 proposals"), "{e}");
+    assert!(net.fuse(&image, &[]).unwrap().depth.data.iter().all(|&d| (d - 1.0).abs() < 1e-6));
 }
 
 #[test]
@@ -408,7 +374,7 @@ fn classical_fusion_beats_the_best_single_proposal_on_a_synthetic_scene() {
     for seed in 0..scenes {
         let (frames, gt) = room(10 + seed);
         let r = run(&frames, BTreeMap::new(), FusionMode::None).unwrap().remove(0);
-        let fused = ClassicalFusion::default().fuse(&frames[2].image, &r.slots, &r.flow_baselines_m).unwrap();
+        let fused = ClassicalFusion::default().fuse(&frames[2].image, &r.slots).unwrap();
         assert!(fused.depth.data.iter().zip(&gt.data).all(|(d, g)| *g <= 0.0 || *d > 0.0), "classical fusion must be dense");
         let best = r.slots.iter().max_by_key(|p| p.confidence.data.iter().filter(|&&c| c >= 0.5).count()).unwrap();
         let mask: Vec<bool> = (0..gt.len()).map(|i| gt.data[i] > 0.0 && best.confidence.data[i] >= 0.5 && best.depth.data[i] > 0.0).collect();

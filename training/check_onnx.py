@@ -4,7 +4,7 @@ Runtime (run in .venv: numpy, onnx, onnxruntime):
 - the sidecar matches `FusionModelConfig` of src/fusion/onnx.rs (exactly its keys:
   serde's deny_unknown_fields; slots 4, downsample 1..8, pad_multiple >= 1, tau > 0);
 - the model has opset >= 17, exactly the sidecar's inputs (rgb, proposals and, in newer
-  models, log_s 1 x 1 and baselines 1 x 4) and its two outputs, dynamic H and W, and runs at several padded sizes with 1 x 1 x H x W outputs;
+  models, log_s 1 x 1) and its two outputs, dynamic H and W, and runs at several padded sizes with 1 x 1 x H x W outputs;
 - with --reference RUN/reference.npz: its outputs equal torch's (max abs difference);
 - with --latency: the median time of one run at 240x320 and at 192x624 (= 188x621, half of
   376x1241, padded to 16) on --threads intra-op threads.
@@ -38,8 +38,8 @@ def check_sidecar(path):
     keys = set(config)
     if not CONFIG_KEYS <= keys or keys - CONFIG_KEYS - OPTIONAL_KEYS:
         fail(f"{path}: keys {sorted(keys)}; FusionModelConfig takes exactly {sorted(CONFIG_KEYS)} + provenance")
-    if not {"rgb", "proposals"} <= set(config["inputs"]) <= {"rgb", "proposals", "log_s", "baselines"} or set(config["outputs"]) != {"log_depth", "log_scale"}:
-        fail(f"{path}: inputs must be rgb, proposals and optionally log_s and baselines, outputs {{log_depth, log_scale}}")
+    if set(config["inputs"]) not in ({"rgb", "proposals"}, {"rgb", "proposals", "log_s"}) or set(config["outputs"]) != {"log_depth", "log_scale"}:
+        fail(f"{path}: inputs must be {{rgb, proposals}} or {{rgb, proposals, log_s}}, outputs {{log_depth, log_scale}}")
     if not all(isinstance(v, str) for v in list(config["inputs"].values()) + list(config["outputs"].values())):
         fail(f"{path}: tensor names must be strings")
     if config["slots"] != 4 or not (isinstance(config["downsample"], int) and 1 <= config["downsample"] <= 8):
@@ -47,15 +47,6 @@ def check_sidecar(path):
     if not (isinstance(config["pad_multiple"], int) and config["pad_multiple"] >= 1) or not config["confidence_tau"] > 0:
         fail(f"{path}: pad_multiple >= 1 and confidence_tau > 0")
     return config
-
-
-# The optional inputs' shapes and the values the checks feed them.
-OPTIONAL_INPUTS = {"log_s": ([1, 1], np.array([[0.7]], np.float32)), "baselines": ([1, 4], np.array([[0.08, 0.15, 0, 0]], np.float32))}
-
-
-def optional_feed(config):
-    """The fixed test values of the optional inputs the sidecar names."""
-    return {config["inputs"][k]: v for k, (_, v) in OPTIONAL_INPUTS.items() if config["inputs"].get(k)}
 
 
 def main():
@@ -81,12 +72,11 @@ def main():
         fail(f"inputs {names_in} != sidecar {config['inputs']}")
     if not set(config["outputs"].values()) <= set(names_out):
         fail(f"outputs {names_out} lack the sidecar's {config['outputs']}")
-    shapes = {config["inputs"][k]: (k, shape) for k, (shape, _) in OPTIONAL_INPUTS.items() if config["inputs"].get(k)}
+    log_s_name = config["inputs"].get("log_s")
     for i in sess.get_inputs():
-        if i.name in shapes:
-            key, shape = shapes[i.name]
-            if list(i.shape) != shape:
-                fail(f"input {i.name} has shape {i.shape}: {key} must be {' x '.join(map(str, shape))}")
+        if i.name == log_s_name:
+            if list(i.shape) != [1, 1]:
+                fail(f"input {i.name} has shape {i.shape}: log_s must be 1 x 1")
         elif len(i.shape) != 4 or isinstance(i.shape[2], int) or isinstance(i.shape[3], int):
             fail(f"input {i.name} has shape {i.shape}: H and W must be dynamic")
     pm = config["pad_multiple"]
@@ -95,7 +85,9 @@ def main():
     rng = np.random.default_rng(0)
     sizes = [(pm, pm), (64, 208), (128, 160), (240, 320), (192, 624)]
     for h, w in sizes:
-        feed = {rgb_name: rng.random((1, 3, h, w), np.float32), prop_name: np.zeros((1, 8, h, w), np.float32)} | optional_feed(config)
+        feed = {rgb_name: rng.random((1, 3, h, w), np.float32), prop_name: np.zeros((1, 8, h, w), np.float32)}
+        if log_s_name:
+            feed[log_s_name] = np.array([[0.7]], np.float32)
         outs = sess.run(out_names, feed)
         for name, o in zip(out_names, outs):
             if o.shape != (1, 1, h, w) or not np.isfinite(o).all():
@@ -108,7 +100,8 @@ def main():
         i = 0
         while f"rgb{i}" in ref:
             feed = {rgb_name: ref[f"rgb{i}"], prop_name: ref[f"proposals{i}"]}
-            feed |= {config["inputs"][k]: ref[f"{k}{i}"] for k in OPTIONAL_INPUTS if config["inputs"].get(k)}
+            if log_s_name:
+                feed[log_s_name] = ref[f"log_s{i}"]
             outs = sess.run(out_names, feed)
             worst = max(worst, float(np.abs(outs[0] - ref[f"log_depth{i}"]).max()), float(np.abs(outs[1] - ref[f"log_scale{i}"]).max()))
             i += 1
@@ -118,7 +111,9 @@ def main():
     if args.latency:
         lat = {}
         for label, (h, w) in {"240x320": (240, 320), "188x621 (padded 192x624)": (192, 624)}.items():
-            feed = {rgb_name: rng.random((1, 3, h, w), np.float32), prop_name: rng.random((1, 8, h, w), np.float32)} | optional_feed(config)
+            feed = {rgb_name: rng.random((1, 3, h, w), np.float32), prop_name: rng.random((1, 8, h, w), np.float32)}
+            if log_s_name:
+                feed[log_s_name] = np.array([[0.7]], np.float32)
             for _ in range(3):
                 sess.run(out_names, feed)
             times = []

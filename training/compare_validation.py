@@ -82,8 +82,8 @@ def main():
         for sequence in sequences:
             scores, bias, proposal_bias, baseline_excess, conf_err = {"metric": [], "median": []}, [], [], [], []
             for e in (e for e in samples if e["source"] == sequence):
-                rgb, gt, slots, baselines = read_sample(args.data, e)
-                depth, conf = C.fuse(sess, config, rgb, slots, flip_average=not args.no_flip, baselines_m=baselines)
+                rgb, gt, slots = read_sample(args.data, e)
+                depth, conf = C.fuse(sess, config, rgb, slots, flip_average=not args.no_flip)
                 m = (gt > MIN_DEPTH) & (gt < MAX_DEPTH)
                 if not m.any():
                     continue

@@ -8,8 +8,6 @@ examples (test_contract.py) and against the Rust binary itself (probe_rust.py).
 Numpy only, so it runs with the Debian interpreter (training) and in .venv (evaluation).
 """
 
-import json
-
 import numpy as np
 
 SLOTS = 4
@@ -135,32 +133,20 @@ def session(ort, model, threads):
     return ort.InferenceSession(model, options, providers=["CPUExecutionProvider"])
 
 
-def slot_baselines(baselines_m, s):
-    """The `baselines` input, 1 x SLOTS: b / s for the flow slots (the first
-    len(baselines_m); baselines in metres), 0 for the others."""
-    out = np.zeros((1, SLOTS), np.float32)
-    for k, b in enumerate(baselines_m):
-        out[0, k] = np.float32(b) / np.float32(s)
-    return out
-
-
-def feed(config, x_rgb, x_prop, s, baselines_m=()):
-    """The ONNX Runtime feed of a model with sidecar `config`: rgb and proposals; where the
-    sidecar names `inputs.log_s`, ln s as a 1 x 1 tensor; where it names
-    `inputs.baselines`, the flow slots' baselines over s (Rust `OnnxFusion::run`)."""
+def feed(config, x_rgb, x_prop, s):
+    """The ONNX Runtime feed of a model with sidecar `config`: rgb and proposals, and where
+    the sidecar names `inputs.log_s` (newer models), ln s as a 1 x 1 tensor (Rust
+    `OnnxFusion::fuse`)."""
     inputs = config["inputs"]
     out = {inputs["rgb"]: x_rgb, inputs["proposals"]: x_prop}
     if inputs.get("log_s"):
         out[inputs["log_s"]] = np.array([[np.log(np.float32(s))]], np.float32)
-    if inputs.get("baselines"):
-        out[inputs["baselines"]] = slot_baselines(baselines_m, s)
     return out
 
 
-def fuse(session, config, rgb, slots, flip_average=True, baselines_m=()):
+def fuse(session, config, rgb, slots, flip_average=True):
     """Fused (depth, confidence) at the image's size, as Rust `OnnxFusion::fuse` makes them
-    with `session` (an ONNX Runtime session of the model with sidecar `config`;
-    `baselines_m`: the baselines of the flow slots, which come first):
+    with `session` (an ONNX Runtime session of the model with sidecar `config`):
     with `flip_average` (flowdepth's default) the network also runs on the mirrored input,
     and the mean of the two log-depths and of the two Laplace scales b is used."""
     h, w, _ = rgb.shape
@@ -170,7 +156,7 @@ def fuse(session, config, rgb, slots, flip_average=True, baselines_m=()):
 
     def run(flip):
         x_rgb, x_prop, s = network_inputs(rgb, slots, f, pm, flip)
-        ld, lb = (np.asarray(o).reshape(o.shape[-2:])[:rh, :rw] for o in session.run(names, feed(config, x_rgb, x_prop, s, baselines_m)))
+        ld, lb = (np.asarray(o).reshape(o.shape[-2:])[:rh, :rw] for o in session.run(names, feed(config, x_rgb, x_prop, s)))
         return (ld[:, ::-1], lb[:, ::-1], s) if flip else (ld, lb, s)
 
     ld, lb, s = run(False)
@@ -216,12 +202,6 @@ def reduce_gt(gt, f):
     """Ground truth at network resolution: the mean of the block's valid (> 0) depths, 0
     where it has none."""
     return reduce(gt, (gt > 0).astype(np.float32), f)[0]
-
-
-def read_slot_baselines(meta_path):
-    """The flow slots' baselines (m), in slot order, of an export sample's meta.json."""
-    with open(meta_path) as f:
-        return json.load(f)["slot_baselines_m"]
 
 
 def read_npy_slots(path, h, w):

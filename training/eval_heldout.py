@@ -68,13 +68,12 @@ def simulated_external(gt, rng):
 
 def read_sample(root, entry):
     """One sample of an export folder: (rgb H x W x 3 uint8, ground truth, the used slots as
-    (depth, confidence) pairs, their baselines in metres)."""
+    (depth, confidence) pairs)."""
     sid, h, w = entry["id"], entry["height"], entry["width"]
     rgb = cv2.cvtColor(cv2.imread(os.path.join(root, sid, "rgb.png"), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
     gt = np.load(os.path.join(root, sid, "gt.npy"))
     slots = C.read_npy_slots(os.path.join(root, sid, "slots.npy"), h, w)
-    baselines = C.read_slot_baselines(os.path.join(root, sid, "meta.json"))
-    return rgb, gt, [(slots[k, 0], slots[k, 1]) for k in range(entry["slots_used"])], baselines
+    return rgb, gt, [(slots[k, 0], slots[k, 1]) for k in range(entry["slots_used"])]
 
 
 def confidence_errors(depth, conf, gt):
@@ -114,13 +113,11 @@ def main():
     coverage = []
     conf_err = []
 
+    def fuse(rgb, slots):
+        return C.fuse(sess, config, rgb, slots)
+
     for e in index["samples"]:
-        rgb, gt, slots, baselines = read_sample(args.data, e)
-
-        def fuse(rgb, slots, n_flow):
-            """The first n_flow of `slots` are flow proposals."""
-            return C.fuse(sess, config, rgb, slots, baselines_m=baselines[:n_flow])
-
+        rgb, gt, slots = read_sample(args.data, e)
         best = max(slots, key=lambda s: int((s[1] >= 0.5).sum()))
         best_depth = np.where(best[1] >= 0.5, best[0], 0)
         coverage.append(float(((best_depth > 0) & (gt > 0)).sum() / max(1, (gt > 0).sum())))
@@ -130,10 +127,10 @@ def main():
             "network": None,
             # The external takes the last slot (a longest-baseline flow proposal gives way, as
             # train_fusion.make_input does).
-            "network+external": fuse(rgb, slots[:C.SLOTS - 1] + [(ext, np.where(ext > 0, C.DEFAULT_EXTERNAL_CONFIDENCE, 0).astype(np.float32))], min(len(slots), C.SLOTS - 1))[0],
-            "network_rgb_only": fuse(rgb, [], 0)[0],
+            "network+external": fuse(rgb, slots[:C.SLOTS - 1] + [(ext, np.where(ext > 0, C.DEFAULT_EXTERNAL_CONFIDENCE, 0).astype(np.float32))])[0],
+            "network_rgb_only": fuse(rgb, [])[0],
         }
-        depth, conf = fuse(rgb, slots, len(slots))
+        depth, conf = fuse(rgb, slots)
         preds["network"] = depth
         conf_err.append(confidence_errors(depth, conf, gt))
         for k, pred in preds.items():

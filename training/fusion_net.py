@@ -6,8 +6,7 @@ Inputs and outputs are those of the contract in `src/fusion/onnx.rs`:
 
 - `rgb` 1 x 3 x H x W (R/255, G/255, B/255), `proposals` 1 x 8 x H x W (per slot k:
   channel 2k = ln(d_k) - ln(s), 2k+1 = c_k; 0 where the slot has no depth), `log_s` 1 x 1
-  (ln s itself; 0 without any proposal), `baselines` 1 x 4 (per slot, the camera baseline
-  of a flow proposal over s, b_k / s; 0 for an external or empty slot);
+  (ln s itself; 0 without any proposal);
 - `log_depth` 1 x 1 x H x W (ln D - ln s) and `log_scale` 1 x 1 x H x W (ln b of a Laplace
   distribution of ln D). H and W must be multiples of 16 (4 downsamplings; the sidecar's
   `pad_multiple`).
@@ -21,12 +20,7 @@ of the global average of the bottleneck features and ln s. The proposal channels
 relative to s, so they cannot tell the network whether the proposals' absolute scale is
 right (translation noise on short baselines scales a whole proposal); with ln s and the
 image's appearance it can learn a scene's metric scale and pull the proposals' scale
-towards it (and give RGB-only input, where ln s = 0, a metric scale). How far to trust a
-flow proposal's scale depends on its baseline: the parallax b / d sets how much a given
-flow or pose error moves the depth, and under per-frame pose noise the source selection
-favours baselines that look longer than they are (README "Where the network's metric
-scale comes from"), most on the shortest; so ln(b_k / s) goes to the global head (with a
-flag per slot: flow or not) and, as constant planes, to the encoder. The same head gives
+towards it (and give RGB-only input, where ln s = 0, a metric scale). The same head gives
 ln b_g, the image's global (scale) uncertainty: the Laplace scale is b = b_local + b_g, so
 the confidence also falls on images whose scale the network is unsure of. Training
 (`forward(..., all_scales=True)`) also returns the coarser predictions (1/2, 1/4, 1/8),
@@ -46,8 +40,6 @@ SLOTS = 4
 GLOBAL_HIDDEN = 64
 LOG_DEPTH_CLAMP = 3.0
 PRIOR_SHRINK = 0.01
-# ln(b / s) is clamped to this range (b / s from 0.0003 to 7).
-LOG_BASELINE_RANGE = (-8.0, 2.0)
 
 
 ACTIVATION = nn.ReLU
@@ -62,7 +54,7 @@ class FusionNet(nn.Module):
         super().__init__()
         self.slots = slots
         c = list(widths)
-        cin = 3 + 3 * slots
+        cin = 3 + 2 * slots
         # Encoder: level 0 at the input resolution, then 4 stride-2 levels.
         self.enc = nn.ModuleList([nn.Sequential(conv(cin, c[0]), conv(c[0], c[0]))])
         for i in range(1, len(c)):
@@ -78,7 +70,7 @@ class FusionNet(nn.Module):
         self.scale_head = nn.Sequential(conv(c[0] + 1, 8), nn.Conv2d(8, 1, 3, padding=1))
         # Global log-scale correction g from the pooled bottleneck and ln s.
         # Two outputs: g, and ln b_g of the image's global (scale) uncertainty.
-        self.global_head = nn.Sequential(nn.Linear(c[-1] + 1 + 2 * slots, GLOBAL_HIDDEN), ACTIVATION(inplace=True), nn.Linear(GLOBAL_HIDDEN, 2))
+        self.global_head = nn.Sequential(nn.Linear(c[-1] + 1, GLOBAL_HIDDEN), ACTIVATION(inplace=True), nn.Linear(GLOBAL_HIDDEN, 2))
         nn.init.zeros_(self.global_head[2].weight)
         nn.init.zeros_(self.global_head[2].bias)
         with torch.no_grad():
@@ -108,19 +100,16 @@ class FusionNet(nn.Module):
         w = proposals[:, 1::2] ** 2
         return (w * ld).sum(dim=1, keepdim=True) / (w.sum(dim=1, keepdim=True) + PRIOR_SHRINK)
 
-    def forward(self, rgb, proposals, log_s, baselines, all_scales=False):
+    def forward(self, rgb, proposals, log_s, all_scales=False):
         proposals = self.clamp_proposals(proposals)
-        flow = (baselines > 0).to(rgb.dtype)
-        log_b = torch.where(baselines > 0, torch.log(baselines.clamp(min=1e-6)), torch.zeros_like(baselines)).clamp(*LOG_BASELINE_RANGE)
-        planes = log_b.reshape(-1, self.slots, 1, 1) * torch.ones_like(rgb[:, :1])
-        x = torch.cat([(rgb - self.rgb_mean) / self.rgb_std, proposals, planes], dim=1)
+        x = torch.cat([(rgb - self.rgb_mean) / self.rgb_std, proposals], dim=1)
         skips = []
         for layer in self.enc:
             x = layer(x)
             skips.append(x)
         x = skips.pop()
         pooled = x.mean(dim=(2, 3))
-        head = self.global_head(torch.cat([pooled, log_s.reshape(-1, 1), log_b, flow], dim=1))
+        head = self.global_head(torch.cat([pooled, log_s.reshape(-1, 1)], dim=1))
         g = head[:, 0:1].view(-1, 1, 1, 1)
         global_log_b = head[:, 1:2].view(-1, 1, 1, 1).clamp(*LOG_SCALE_RANGE)
         residuals = []
@@ -141,15 +130,15 @@ class FusionNet(nn.Module):
 
 
 class ExportWrapper(nn.Module):
-    """What goes into the ONNX file: the four contract inputs (rgb, proposals, log_s,
-    baselines), the two contract outputs."""
+    """What goes into the ONNX file: the three contract inputs (rgb, proposals, log_s), the
+    two contract outputs."""
 
     def __init__(self, net):
         super().__init__()
         self.net = net
 
-    def forward(self, rgb, proposals, log_s, baselines):
-        return self.net(rgb, proposals, log_s, baselines)
+    def forward(self, rgb, proposals, log_s):
+        return self.net(rgb, proposals, log_s)
 
 
 def parameter_count(net):

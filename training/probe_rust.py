@@ -167,8 +167,7 @@ def compare(binary, tmp, model, config, window, name, label, depth_tol, conf_tol
     h, w, _ = rgb.shape
     session = C.session(ort, model, 2)
     s = C.proposal_scale(slots) or 1.0  # the s the contract uses (1 without confident depth)
-    baselines = sorted(src["baseline_m"] for src in summary["targets"][0]["sources"])  # the flow slots' order
-    depth, conf = C.fuse(session, config, rgb, slots, baselines_m=baselines)
+    depth, conf = C.fuse(session, config, rgb, slots)
     rust_depth = np.load(os.path.join(out, f"{name}.depth.npy"))
     rust_conf = np.load(os.path.join(out, f"{name}.conf.npy"))
     worst_depth = float((np.abs(depth - rust_depth) / rust_depth).max())

@@ -106,14 +106,6 @@ def test_feed_adds_log_s_only_when_the_sidecar_names_it():
     assert C.feed(new, x_rgb, x_prop, 1.0)["ln_s"][0, 0] == 0.0  # no proposal: s = 1
 
 
-def test_feed_adds_the_flow_slots_baselines_over_s_when_the_sidecar_names_them():
-    x_rgb, x_prop = np.zeros((1, 3, 4, 4), np.float32), np.zeros((1, 8, 4, 4), np.float32)
-    assert "b" not in C.feed({"inputs": {"rgb": "rgb", "proposals": "p", "log_s": "ln_s"}}, x_rgb, x_prop, 2.0, [0.3])
-    f = C.feed({"inputs": {"rgb": "rgb", "proposals": "p", "log_s": "ln_s", "baselines": "b"}}, x_rgb, x_prop, 2.0, [0.3, 0.5])
-    assert f["b"].shape == (1, 4) and f["b"].dtype == np.float32
-    assert np.allclose(f["b"], [[0.15, 0.25, 0.0, 0.0]], rtol=1e-6, atol=0)  # b / s for the two flow slots, 0 for the rest
-
-
 def test_resize_and_outputs():
     i0, i1, f = C.taps(4, 8)
     assert (i0[0], i1[0], f[0]) == (0, 1, 0.5)

@@ -12,9 +12,7 @@ confidence-weighted mean of ln d and the block's mean confidence), log-depths re
 the scale s (the median depth of the slots' pixels with confidence >= 0.5, else >= 0.05,
 else 1: a sample with every slot dropped has s = 1, exactly as in Rust, so the RGB-only
 network must predict metric depth), ln s itself as the third input `log_s` (the network's
-global head uses it to correct the proposals' absolute scale), each flow slot's camera
-baseline over s as the fourth input `baselines` (the export's `slot_baselines_m`: how far
-to trust that proposal's scale), and it is trained against
+global head uses it to correct the proposals' absolute scale), and it is trained against
 the ground truth reduced the same way (mean of the valid depths of a block).
 
 Loss (paper: lambda_d = 1, lambda_s = 0.5): at each of the 4 output scales (upsampled to
@@ -109,7 +107,6 @@ def load_sample(root, entry):
     gt = np.load(os.path.join(root, sid, "gt.npy")).astype(np.float32)
     slots = C.read_npy_slots(os.path.join(root, sid, "slots.npy"), h, w)
     used = [k for k in range(C.SLOTS) if (slots[k, 0] > 0).any()]
-    baselines = C.read_slot_baselines(os.path.join(root, sid, "meta.json"))
     flow = []
     hists = []
     for k in used:
@@ -128,7 +125,6 @@ def load_sample(root, entry):
         "rgb": C.reduce_rgb(rgb, DOWNSAMPLE),
         "gt": C.reduce_gt(gt, DOWNSAMPLE),
         "flow": flow,
-        "baselines": [float(baselines[k]) for k in used],
         "hists": hists,
         "exact_s": exact,
     }
@@ -195,7 +191,7 @@ def simulated_external(rng, gt):
 
 def make_input(sample, rng, train=True, config=None):
     """The network input of one sample: (rgb 3xHxW, proposals 8xHxW, gt_log 1xHxW, mask,
-    ln s 1, baselines 4: b / s of the flow slots, 0 elsewhere), padded to a multiple of PAD_MULTIPLE as the contract pads (rgb replicates the
+    ln s 1), padded to a multiple of PAD_MULTIPLE as the contract pads (rgb replicates the
     edge, proposals and ground truth are 0 there).
 
     `config` fixes the simulation for validation: dict(keep=[...], externals=n, seed)."""
@@ -248,9 +244,7 @@ def make_input(sample, rng, train=True, config=None):
         s = 1.0 if s is None else s
     ln_s = np.float32(math.log(s))
     prop = np.zeros((2 * C.SLOTS, h, w), np.float32)
-    baselines = np.zeros(C.SLOTS, np.float32)
     for i, pos in zip(keep, flow_pos):
-        baselines[pos] = np.float32(sample["baselines"][i]) / np.float32(s)
         ld, cf = sample["flow"][i]
         prop[2 * pos] = np.where(cf > 0, ld - ln_s, 0)
         prop[2 * pos + 1] = cf
@@ -274,7 +268,7 @@ def make_input(sample, rng, train=True, config=None):
     prop = np.stack([C.pad(np.ascontiguousarray(ch), ph, pw, False) for ch in prop])
     gt_log = C.pad(np.ascontiguousarray(gt_log), ph, pw, False)[None]
     mask = C.pad(np.ascontiguousarray(mask).astype(np.float32), ph, pw, False)[None]
-    return rgb.astype(np.float32), prop, gt_log, mask, np.array([ln_s], np.float32), baselines
+    return rgb.astype(np.float32), prop, gt_log, mask, np.array([ln_s], np.float32)
 
 
 def colour_jitter(rng, rgb):
@@ -292,8 +286,8 @@ def colour_jitter(rng, rgb):
 
 def batch(samples, rng, train=True, configs=None):
     items = [make_input(s, rng, train, None if configs is None else configs[i]) for i, s in enumerate(samples)]
-    rgb, prop, gt_log, mask, log_s, baselines = [torch.from_numpy(np.stack([it[j] for it in items])) for j in range(6)]
-    return rgb, prop, log_s, baselines, gt_log, mask
+    rgb, prop, gt_log, mask, log_s = [torch.from_numpy(np.stack([it[j] for it in items])) for j in range(5)]
+    return rgb, prop, log_s, gt_log, mask
 
 
 # ----------------------------------------------------------------------------- loss
@@ -331,8 +325,8 @@ def depth_l1(ld, gt_log, mask, n):
     return (1 - SCALE_INVARIANT_WEIGHT) * metric + SCALE_INVARIANT_WEIGHT * invariant
 
 
-def losses(net, rgb, prop, log_s, baselines, gt_log, mask):
-    log_depth, log_scale, coarse = net(rgb, prop, log_s, baselines, all_scales=True)
+def losses(net, rgb, prop, log_s, gt_log, mask):
+    log_depth, log_scale, coarse = net(rgb, prop, log_s, all_scales=True)
     n = mask.sum().clamp(min=1)
     terms = {"depth": 0.0, "smooth": 0.0}
     for i, ld in enumerate([log_depth] + coarse[::-1]):
@@ -365,8 +359,8 @@ def validate(net, val, seed):
         rng = np.random.default_rng(seed)
         acc = {"l1": 0.0, "nll": 0.0, "abs_rel": 0.0, "abs_rel_med": 0.0}
         for s in val:
-            rgb, prop, log_s, baselines, gt_log, mask = batch([s], rng, train=False, configs=[cfg])
-            ld, lb = net(rgb, prop, log_s, baselines)
+            rgb, prop, log_s, gt_log, mask = batch([s], rng, train=False, configs=[cfg])
+            ld, lb = net(rgb, prop, log_s)
             m = mask > 0
             n = m.sum().clamp(min=1)
             err = (ld - gt_log).abs()
@@ -399,11 +393,11 @@ def export_onnx(net, path):
     net = net.to(memory_format=torch.contiguous_format)
     net.eval()
     wrapper = ExportWrapper(net)
-    dummy = (torch.rand(1, 3, 64, 96), torch.zeros(1, 8, 64, 96), torch.zeros(1, 1), torch.zeros(1, C.SLOTS))
+    dummy = (torch.rand(1, 3, 64, 96), torch.zeros(1, 8, 64, 96), torch.zeros(1, 1))
     axes = {"rgb": {2: "height", 3: "width"}, "proposals": {2: "height", 3: "width"},
             "log_depth": {2: "height", 3: "width"}, "log_scale": {2: "height", 3: "width"}}
     tmp = path + ".tmp"
-    torch.onnx.export(wrapper, dummy, tmp, opset_version=17, input_names=["rgb", "proposals", "log_s", "baselines"],
+    torch.onnx.export(wrapper, dummy, tmp, opset_version=17, input_names=["rgb", "proposals", "log_s"],
                       output_names=["log_depth", "log_scale"], dynamic_axes=axes, do_constant_folding=True)
     os.replace(tmp, path)
 
@@ -511,9 +505,9 @@ def main():
             g["lr"] = lr_at(step)
         group = groups[names[int(rng.choice(len(names), p=weights))]]
         picks = [group[int(i)] for i in rng.integers(0, len(group), args.batch)]
-        rgb, prop, log_s, baselines, gt_log, mask = batch(picks, rng)
+        rgb, prop, log_s, gt_log, mask = batch(picks, rng)
         rgb, prop = rgb.contiguous(memory_format=torch.channels_last), prop.contiguous(memory_format=torch.channels_last)
-        total, parts = losses(net, rgb, prop, log_s, baselines, gt_log, mask)
+        total, parts = losses(net, rgb, prop, log_s, gt_log, mask)
         opt.zero_grad()
         total.backward()
         torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
@@ -547,9 +541,9 @@ def main():
     ref_rng = np.random.default_rng(7)
     ref = {}
     for i, s in enumerate(val[:2] if len(val) >= 2 else val + train[:1]):
-        rgb, prop, log_s, baselines, gt_log, mask = batch([s], ref_rng, train=False, configs=[VAL_CONFIGS["flow+external"]])
-        ld, lb = net(rgb, prop, log_s, baselines)
-        ref.update({f"rgb{i}": rgb.numpy(), f"proposals{i}": prop.numpy(), f"log_s{i}": log_s.numpy(), f"baselines{i}": baselines.numpy(),
+        rgb, prop, log_s, gt_log, mask = batch([s], ref_rng, train=False, configs=[VAL_CONFIGS["flow+external"]])
+        ld, lb = net(rgb, prop, log_s)
+        ref.update({f"rgb{i}": rgb.numpy(), f"proposals{i}": prop.numpy(), f"log_s{i}": log_s.numpy(),
                     f"log_depth{i}": ld.detach().numpy(), f"log_scale{i}": lb.detach().numpy()})
     np.savez(os.path.join(args.run, "reference.npz"), **ref)
 
@@ -590,7 +584,7 @@ def main():
         "downsample": DOWNSAMPLE,
         "pad_multiple": PAD_MULTIPLE,
         "confidence_tau": CONFIDENCE_TAU,
-        "inputs": {"rgb": "rgb", "proposals": "proposals", "log_s": "log_s", "baselines": "baselines"},
+        "inputs": {"rgb": "rgb", "proposals": "proposals", "log_s": "log_s"},
         "outputs": {"log_depth": "log_depth", "log_scale": "log_scale"},
         "provenance": provenance,
     }

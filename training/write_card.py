@@ -262,11 +262,6 @@ def main():
         w(f"- `{config['inputs']['log_s']}` 1x1 (sidecar `inputs.log_s`): ln s itself (0 without proposals). The proposal channels "
           "are relative to s; this input lets the network judge and correct the absolute scale (older two-input models have no "
           "`inputs.log_s` and flowdepth then passes only rgb and proposals).")
-    if config["inputs"].get("baselines"):
-        w(f"- `{config['inputs']['baselines']}` 1x4 (sidecar `inputs.baselines`): per slot b_k / s, the flow proposal's camera "
-          "baseline (metres, from the poses the pipeline used) over s; 0 for an external or empty slot. The network reads "
-          "ln(b_k / s) and a flow flag per slot in its global head and ln(b_k / s) as constant planes in its encoder: how far "
-          "to trust each proposal's scale.")
     w("- Outputs: `log_depth` = ln D - ln s; `log_scale` = ln b of a Laplace distribution of ln D. flowdepth crops the "
       "padding, resizes both bilinearly to the image, D = s exp(log_depth), confidence = 1 - exp(-tau / b) with tau = 0.1: "
       "the probability that |ln D - ln D_true| < 0.1 under the network's distribution.")

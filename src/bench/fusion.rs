@@ -178,8 +178,7 @@ fn evaluate(sequence: &Sequence, first: usize, settings: &Settings, flow: &dyn F
     for t in (first..frames.len()).step_by(settings.step) {
         let noisy = perturb_frames(&frames, t, &noise, true, &mut rng);
         let Some(gt) = sequence.frames[t].ground_truth(frames[t].image.width, frames[t].image.height)? else { continue };
-        // The fusion input of one pipeline setting: slots and flow baselines.
-        let run = |refine: bool, rotation_prior_deg: Option<f64>, align_scales: bool, external: Vec<ExternalProposal>| -> Result<Option<(Vec<Proposal>, Vec<f64>)>> {
+        let run = |refine: bool, rotation_prior_deg: Option<f64>, align_scales: bool, external: Vec<ExternalProposal>| -> Result<Option<Vec<Proposal>>> {
             let refine_options = RefineOptions { rotation_prior_deg, align_scales, ..RefineOptions::default() };
             let options = Options {
                 scene: sequence.scene,
@@ -190,19 +189,19 @@ fn evaluate(sequence: &Sequence, first: usize, settings: &Settings, flow: &dyn F
                 fusion: Some(FusionMode::None),
                 ..Options::default()
             };
-            Ok(estimate_one(&noisy, t, &options, &flows, &none, external)?.map(|r| (r.slots, r.flow_baselines_m)))
+            Ok(estimate_one(&noisy, t, &options, &flows, &none, external)?.map(|r| r.slots))
         };
-        let Some((slots, baselines)) = run(true, Some(NOISE.rotation_deg), true, Vec::new())? else { continue };
+        let Some(slots) = run(true, Some(NOISE.rotation_deg), true, Vec::new())? else { continue };
         let image = &frames[t].image;
-        let best = slots.iter().max_by_key(|p| p.confidence.data.iter().filter(|&&c| c >= 0.5).count()).cloned().unwrap_or_else(|| BestProposal.fuse(image, &[], &[]).expect("empty fuse"));
+        let best = slots.iter().max_by_key(|p| p.confidence.data.iter().filter(|&&c| c >= 0.5).count()).cloned().unwrap_or_else(|| BestProposal.fuse(image, &[]).expect("empty fuse"));
         let best_depth = masked(&best, 0.5);
         let gt_px = gt.data.iter().filter(|&&d| d > 0.0).count();
         scores.coverage.push(best_depth.data.iter().zip(&gt.data).filter(|(d, g)| **d > 0.0 && **g > 0.0).count() as f64 / gt_px.max(1) as f64);
-        let mut preds: Vec<Option<ScalarMap>> = vec![Some(best_depth), Some(classical.fuse(image, &slots, &baselines)?.depth)];
+        let mut preds: Vec<Option<ScalarMap>> = vec![Some(best_depth), Some(classical.fuse(image, &slots)?.depth)];
         let mut refined_confidence = None;
         match network {
             Some(net) => {
-                let with_refine = net.fuse(image, &slots, &baselines)?;
+                let with_refine = net.fuse(image, &slots)?;
                 refined_confidence = Some(with_refine.confidence);
                 // Through the pipeline, which decides which extra sources give way to it.
                 let external = ExternalProposal { depth: simulated_external(&gt, &mut rng), confidence: None };
@@ -210,13 +209,12 @@ fn evaluate(sequence: &Sequence, first: usize, settings: &Settings, flow: &dyn F
                 let unrefined = run(false, None, true, Vec::new())?.unwrap_or_default();
                 let no_prior = run(true, None, true, Vec::new())?.unwrap_or_default();
                 let own_scales = run(true, Some(NOISE.rotation_deg), false, Vec::new())?.unwrap_or_default();
-                let fuse = |(slots, baselines): &(Vec<Proposal>, Vec<f64>)| net.fuse(image, slots, baselines).map(|p| Some(p.depth));
-                preds.push(fuse(&unrefined)?);
+                preds.push(Some(net.fuse(image, &unrefined)?.depth));
                 preds.push(Some(with_refine.depth));
-                preds.push(fuse(&no_prior)?);
-                preds.push(fuse(&own_scales)?);
-                preds.push(fuse(&with_external)?);
-                preds.push(fuse(&Default::default())?);
+                preds.push(Some(net.fuse(image, &no_prior)?.depth));
+                preds.push(Some(net.fuse(image, &own_scales)?.depth));
+                preds.push(Some(net.fuse(image, &with_external)?.depth));
+                preds.push(Some(net.fuse(image, &[])?.depth));
             }
             None => preds.extend([None, None, None, None, None, None]),
         }

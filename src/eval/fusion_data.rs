@@ -13,8 +13,7 @@
 //! <id>/gt.npy                float32 H x W ground-truth depth, metres (0 = unknown)
 //! <id>/slots.npy             float32 4 x 2 x H x W: per slot (depth, confidence); empty = 0
 //! <id>/meta.json             sources (baseline_m from the perturbed poses the pipeline saw,
-//!                            baseline_exact_m from the exact ones), slot_baselines_m (the
-//!                            flow slots' baseline_m in slot order), pose noise, refinement
+//!                            baseline_exact_m from the exact ones), pose noise, refinement
 //! ```
 
 use std::collections::BTreeMap;
@@ -190,7 +189,6 @@ fn export_sequence(out: &Path, id: &str, label: &str, sequence: &Sequence, targe
         let id = format!("{id}_{}", frame.name);
         let meta = serde_json::json!({
             "source": label, "frame": frame.name, "pose_noise": settings.noise, "pose_noise_at_max": at_max, "refine_options": settings.refine,
-            "slot_baselines_m": result.flow_baselines_m,
             "sources": result.sources.iter().map(|s| serde_json::json!({
                 "frame": frames[s.index].name, "baseline_m": s.baseline_m,
                 "baseline_exact_m": (centre(&frames[s.index].c2w) - centre(&frame.c2w)).norm(),
@@ -257,7 +255,7 @@ fn export_synthetic(out: &Path, id: &str, count: usize, settings: &ExportSetting
         let options = settings.options(setting);
         let Some(result) = estimate_one(&noisy, t, &options, settings.flows, &fusions, Vec::new())? else { continue };
         let id = format!("{id}_{n:05}");
-        let meta = serde_json::json!({"source": "synthetic", "setting": setting, "pose_noise": settings.noise, "pose_noise_at_max": at_max, "refine_options": settings.refine, "sources": result.sources.len(), "slot_baselines_m": result.flow_baselines_m});
+        let meta = serde_json::json!({"source": "synthetic", "setting": setting, "pose_noise": settings.noise, "pose_noise_at_max": at_max, "refine_options": settings.refine, "sources": result.sources.len()});
         write_sample(out, &id, &frames[t], &depths[t], &result, &meta)?;
         index.samples.push(IndexEntry { id, source: "synthetic".into(), width: w, height: h, slots_used: result.slots.len() });
     }

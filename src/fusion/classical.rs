@@ -21,7 +21,7 @@ impl Fusion for ClassicalFusion {
         FusionMode::Classical
     }
 
-    fn fuse(&self, target: &RgbImage, slots: &[Proposal], _flow_baselines_m: &[f64]) -> Result<Proposal> {
+    fn fuse(&self, target: &RgbImage, slots: &[Proposal]) -> Result<Proposal> {
         Ok(fuse_classical(target, slots, &self.params))
     }
 }

@@ -5,9 +5,7 @@
 //! and [`SLOTS`] proposal slots, each a (depth, confidence) pair of the target's size.
 //! Flow proposals fill the first slots in order of increasing baseline, external proposals
 //! (depth from other methods) the rest; an empty slot has confidence 0 everywhere, and a
-//! pixel without depth has depth 0 and confidence 0. Beside the slots, each flow
-//! proposal's camera baseline (metres, from the poses the pipeline used), which tells how far its
-//! scale can be trusted.
+//! pixel without depth has depth 0 and confidence 0.
 
 use serde::{Deserialize, Serialize};
 
@@ -39,9 +37,8 @@ pub enum FusionMode {
 /// A way to fuse proposal slots into one dense depth map with its confidence.
 pub trait Fusion: Send + Sync {
     fn mode(&self) -> FusionMode;
-    /// `slots` (at most [`SLOTS`], all of the target's size) in the slot order above;
-    /// `flow_baselines_m`: the baselines of the flow proposals, the first slots.
-    fn fuse(&self, target: &RgbImage, slots: &[Proposal], flow_baselines_m: &[f64]) -> Result<Proposal>;
+    /// `slots` (at most [`SLOTS`], all of the target's size) in the slot order above.
+    fn fuse(&self, target: &RgbImage, slots: &[Proposal]) -> Result<Proposal>;
 }
 
 /// The fusions a process has: the two classical ones always, the network when its model
@@ -85,7 +82,7 @@ impl Fusion for BestProposal {
         FusionMode::None
     }
 
-    fn fuse(&self, target: &RgbImage, slots: &[Proposal], _flow_baselines_m: &[f64]) -> Result<Proposal> {
+    fn fuse(&self, target: &RgbImage, slots: &[Proposal]) -> Result<Proposal> {
         let (w, h) = (target.width, target.height);
         let mut best = Proposal { depth: Grid::filled(w, h, 0.0), confidence: Grid::filled(w, h, 0.0) };
         for p in slots {
@@ -112,7 +109,7 @@ mod tests {
     fn most_confident_proposal_wins_each_pixel() {
         let a = proposal(vec![1.0, 2.0], vec![0.9, 0.1]);
         let b = proposal(vec![3.0, 4.0], vec![0.9, 0.5]);
-        let f = BestProposal.fuse(&Grid::filled(2, 1, [0; 3]), &[a, b], &[]).unwrap();
+        let f = BestProposal.fuse(&Grid::filled(2, 1, [0; 3]), &[a, b]).unwrap();
         assert_eq!(f.depth.data, vec![1.0, 4.0]);
         assert_eq!(f.confidence.data, vec![0.9, 0.5]);
     }

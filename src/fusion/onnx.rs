@@ -11,10 +11,6 @@
 //! - optional input `log_s` (sidecar `inputs.log_s`, absent in older models): 1 x 1, ln(s)
 //!   itself (0 without any proposal), so that the network can judge (and correct) the
 //!   absolute scale of the proposals, which the relative channels above do not carry;
-//! - optional input `baselines` (sidecar `inputs.baselines`): 1 x N, per slot b_k / s, the
-//!   flow proposal's camera baseline (metres) over s, 0 for an external or empty slot: how
-//!   far to trust that proposal's scale (the parallax, and how much per-frame pose noise
-//!   can have lengthened the baseline the source selection saw);
 //! - output `log_depth`: 1 x 1 x H x W, ln(D) - ln(s);
 //! - output `log_scale`: 1 x 1 x H x W, ln(b) of a Laplace distribution of ln(D).
 //!
@@ -69,10 +65,6 @@ pub struct FusionInputs {
     /// the two inputs above.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub log_s: Option<String>,
-    /// Name of the 1 x N input holding the flow slots' baselines over s; `None`: the model
-    /// does not take them.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub baselines: Option<String>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -171,7 +163,7 @@ impl OnnxFusion {
 fn check_model(session: &ort::session::Session, config: &FusionModelConfig) -> std::result::Result<(), String> {
     let inputs: Vec<&str> = session.inputs().iter().map(|i| i.name()).collect();
     let outputs: Vec<&str> = session.outputs().iter().map(|o| o.name()).collect();
-    let expected: Vec<&String> = [&config.inputs.rgb, &config.inputs.proposals].into_iter().chain(&config.inputs.log_s).chain(&config.inputs.baselines).collect();
+    let expected: Vec<&String> = [&config.inputs.rgb, &config.inputs.proposals].into_iter().chain(config.inputs.log_s.as_ref()).collect();
     for name in &expected {
         if !inputs.contains(&name.as_str()) {
             return Err(format!("no input `{name}` (the model has {inputs:?})"));
@@ -266,13 +258,11 @@ fn pad(plane: &[f32], l: &Layout, replicate: bool, flip: bool, out: &mut Vec<f32
 }
 
 /// The network-resolution inputs before padding: three RGB planes (padding replicates
-/// their edges), then per slot its log-depth and confidence planes (zero padding), s, and
-/// per slot b / s (0 but for flow slots).
+/// their edges), then per slot its log-depth and confidence planes (zero padding), and s.
 struct Reduced {
     rgb: Vec<Vec<f32>>,
     proposals: Vec<Vec<f32>>,
     s: f32,
-    baselines: Vec<f32>,
 }
 
 impl Reduced {
@@ -288,7 +278,7 @@ impl Reduced {
 
 impl OnnxFusion {
     /// The inputs at network resolution, before padding.
-    fn reduced(&self, target: &RgbImage, slots: &[Proposal], flow_baselines_m: &[f64], l: &Layout) -> Reduced {
+    fn reduced(&self, target: &RgbImage, slots: &[Proposal], l: &Layout) -> Reduced {
         let f = self.config.downsample;
         // The scale (a sequential selection) beside the parallel RGB reduction.
         let (rgb, s) = rayon::join(
@@ -308,8 +298,7 @@ impl OnnxFusion {
                 None => proposals.extend([vec![0.0; l.rw * l.rh], vec![0.0; l.rw * l.rh]]),
             }
         }
-        let baselines = (0..SLOTS).map(|k| flow_baselines_m.get(k).map_or(0.0, |&b| b as f32 / s)).collect();
-        Reduced { rgb, proposals, s, baselines }
+        Reduced { rgb, proposals, s }
     }
 
     /// One network run on the (mirrored when `flip`) input: log-depth and log-scale at the
@@ -326,10 +315,6 @@ impl OnnxFusion {
         if let Some(name) = &self.config.inputs.log_s {
             let log_s = Tensor::from_array(([1usize, 1], vec![inputs.s.ln()])).map_err(|e| model_err("input", &e))?;
             feed.push((Cow::from(name.as_str()), SessionInputValue::from(log_s)));
-        }
-        if let Some(name) = &self.config.inputs.baselines {
-            let baselines = Tensor::from_array(([1usize, SLOTS], inputs.baselines.clone())).map_err(|e| model_err("input", &e))?;
-            feed.push((Cow::from(name.as_str()), SessionInputValue::from(baselines)));
         }
         let mut session = self.pool.checkout();
         let outputs = session.run(feed).map_err(|e| model_err("run", &e))?;
@@ -352,19 +337,16 @@ impl Fusion for OnnxFusion {
         FusionMode::Onnx
     }
 
-    fn fuse(&self, target: &RgbImage, slots: &[Proposal], flow_baselines_m: &[f64]) -> Result<Proposal> {
+    fn fuse(&self, target: &RgbImage, slots: &[Proposal]) -> Result<Proposal> {
         let (w, h) = (target.width, target.height);
         if slots.len() > SLOTS {
             return Err(Error::invalid("proposals", format!("{} proposals, the fusion network takes at most {SLOTS}", slots.len())));
-        }
-        if flow_baselines_m.len() > slots.len() {
-            return Err(Error::Internal(format!("{} flow baselines for {} proposals", flow_baselines_m.len(), slots.len())));
         }
         if w == 0 || h == 0 {
             return Err(Error::invalid("target", "empty image"));
         }
         let l = Layout::new(w, h, &self.config);
-        let inputs = self.reduced(target, slots, flow_baselines_m, &l);
+        let inputs = self.reduced(target, slots, &l);
         // The network was trained on mirrored inputs too; with `flip`, the mean of its two
         // answers (log-depth, and the Laplace scale b) is the estimate. Each run holds a
         // session only while it runs, so concurrent fusions cannot deadlock on the pool.
@@ -399,7 +381,7 @@ mod tests {
             downsample,
             pad_multiple: 4,
             confidence_tau: 0.1,
-            inputs: FusionInputs { rgb: "rgb".into(), proposals: "proposals".into(), log_s: None, baselines: None },
+            inputs: FusionInputs { rgb: "rgb".into(), proposals: "proposals".into(), log_s: None },
             outputs: FusionOutputs { log_depth: "log_depth".into(), log_scale: "log_scale".into() },
             provenance: serde_json::Value::Null,
         };
@@ -425,7 +407,7 @@ mod tests {
     }
 
     #[test]
-    fn sidecars_with_and_without_the_optional_inputs_parse() {
+    fn sidecars_with_and_without_log_s_parse() {
         let old = r#"{"slots": 4, "downsample": 2, "pad_multiple": 16, "confidence_tau": 0.1,
             "inputs": {"rgb": "rgb", "proposals": "proposals"}, "outputs": {"log_depth": "log_depth", "log_scale": "log_scale"}}"#;
         let config: FusionModelConfig = serde_json::from_str(old).unwrap();
@@ -435,10 +417,6 @@ mod tests {
         let new = old.replace(r#""proposals": "proposals"}"#, r#""proposals": "proposals", "log_s": "ln_s"}"#);
         let config: FusionModelConfig = serde_json::from_str(&new).unwrap();
         assert_eq!(config.inputs.log_s.as_deref(), Some("ln_s"));
-        assert_eq!(config.inputs.baselines, None);
-        let newest = new.replace(r#""log_s": "ln_s"}"#, r#""log_s": "ln_s", "baselines": "b"}"#);
-        let config: FusionModelConfig = serde_json::from_str(&newest).unwrap();
-        assert_eq!(config.inputs.baselines.as_deref(), Some("b"));
         let typo = old.replace(r#""proposals": "proposals"}"#, r#""proposals": "proposals", "log_scale": "ln_s"}"#);
         assert!(serde_json::from_str::<FusionModelConfig>(&typo).is_err(), "unknown input keys are rejected");
     }
