@@ -65,12 +65,11 @@ pub fn align_scales(proposals: &mut [Proposal], baselines: &[f64]) -> Vec<f64> {
 /// [`CONFIDENT`] where D has depth too (pooled; after [`align_scales`] the proposals share one
 /// scale). `None` with fewer such pixels than [`MIN_OVERLAP_FRACTION`] of the image.
 pub fn factor_to_proposals(depth: &ScalarMap, proposals: &[Proposal]) -> Option<f64> {
-    let logs = proposals
-        .iter()
-        .flat_map(|p| p.depth.data.iter().zip(&p.confidence.data).zip(&depth.data))
-        .filter(|((d, c), fused)| **d > 0.0 && **c >= CONFIDENT && **fused > 0.0)
-        .map(|((d, _), fused)| (d / fused).ln())
-        .collect();
+    let mut logs = Vec::with_capacity(proposals.len() * depth.data.len());
+    for p in proposals {
+        let pixels = p.depth.data.iter().zip(&p.confidence.data).zip(&depth.data);
+        logs.extend(pixels.filter(|((d, c), fused)| **d > 0.0 && **c >= CONFIDENT && **fused > 0.0).map(|((d, _), fused)| (d / fused).ln()));
+    }
     median(logs, min_pixels(depth.data.len())).map(f64::exp)
 }
 
@@ -83,10 +82,10 @@ fn min_pixels(pixels: usize) -> usize {
 /// [`CONFIDENT`], or `None` with fewer than `min_overlap` such pixels.
 fn median_log_ratio(a: &Proposal, b: &Proposal, min_overlap: usize) -> Option<f64> {
     let confident = |p: &Proposal, i: usize| p.depth.data[i] > 0.0 && p.confidence.data[i] >= CONFIDENT;
-    let logs = (0..a.depth.data.len())
-        .filter(|&i| confident(a, i) && confident(b, i))
-        .map(|i| (a.depth.data[i] / b.depth.data[i]).ln())
-        .collect();
+    // Room for every pixel up front: a filtered collect regrows the vector, which costs more
+    // than the median's selection.
+    let mut logs = Vec::with_capacity(a.depth.data.len());
+    logs.extend((0..a.depth.data.len()).filter(|&i| confident(a, i) && confident(b, i)).map(|i| (a.depth.data[i] / b.depth.data[i]).ln()));
     median(logs, min_overlap)
 }
 

@@ -183,12 +183,10 @@ fn check_model(session: &ort::session::Session, config: &FusionModelConfig) -> s
 /// The scale s of the contract: the median depth of confident slot pixels.
 pub fn proposal_scale(slots: &[Proposal]) -> Option<f32> {
     [0.5f32, 0.05].into_iter().find_map(|threshold| {
-        let depths = slots
-            .iter()
-            .flat_map(|p| p.depth.data.iter().zip(&p.confidence.data))
-            .filter(|(d, c)| **d > 0.0 && **c >= threshold)
-            .map(|(d, _)| *d)
-            .collect();
+        let mut depths = Vec::with_capacity(slots.iter().map(|p| p.depth.data.len()).sum());
+        for p in slots {
+            depths.extend(p.depth.data.iter().zip(&p.confidence.data).filter(|(d, c)| **d > 0.0 && **c >= threshold).map(|(d, _)| *d));
+        }
         crate::scale::median(depths, 1).map(|m| m as f32)
     })
 }
@@ -241,19 +239,31 @@ fn reduce(l: &Layout, f: usize, value: impl Fn(usize) -> f32 + Sync, weight: imp
     (v, mean_weight)
 }
 
+/// Appends `row`, reversed when `flip`.
+fn extend_row(out: &mut Vec<f32>, row: &[f32], flip: bool) {
+    if flip {
+        out.extend(row.iter().rev());
+    } else {
+        out.extend_from_slice(row);
+    }
+}
+
 /// Pads a reduced plane (mirrored left-right when `flip`) to the padded size, replicating
 /// edges or with zeros.
 fn pad(plane: &[f32], l: &Layout, replicate: bool, flip: bool, out: &mut Vec<f32>) {
-    let column = |x: usize| if flip { l.rw - 1 - x } else { x };
     for y in 0..l.ph {
-        for x in 0..l.pw {
-            let inside = y < l.rh && x < l.rw;
-            out.push(match (inside, replicate) {
-                (true, _) => plane[y * l.rw + column(x)],
-                (false, true) => plane[y.min(l.rh - 1) * l.rw + column(x.min(l.rw - 1))],
-                (false, false) => 0.0,
-            });
+        if y >= l.rh && !replicate {
+            out.resize(out.len() + l.pw, 0.0);
+            continue;
         }
+        let row = &plane[y.min(l.rh - 1) * l.rw..][..l.rw];
+        extend_row(out, row, flip);
+        let edge = match (replicate, flip) {
+            (false, _) => 0.0,
+            (true, false) => row[l.rw - 1],
+            (true, true) => row[0],
+        };
+        out.resize(out.len() + l.pw - l.rw, edge);
     }
 }
 
@@ -325,8 +335,9 @@ impl OnnxFusion {
                 return Err(model_err("output", &format!("`{name}` has shape {shape:?}, expected [1, 1, {}, {}]", l.ph, l.pw)));
             }
             // Crop the padding (and undo the mirror).
-            let column = |x: usize| if flip { l.rw - 1 - x } else { x };
-            Ok((0..l.rh).flat_map(|y| (0..l.rw).map(move |x| data[y * l.pw + column(x)])).collect())
+            let mut plane = Vec::with_capacity(l.rw * l.rh);
+            data.chunks(l.pw).take(l.rh).for_each(|row| extend_row(&mut plane, &row[..l.rw], flip));
+            Ok(plane)
         };
         Ok((plane(&self.config.outputs.log_depth)?, plane(&self.config.outputs.log_scale)?))
     }
@@ -359,13 +370,13 @@ impl Fusion for OnnxFusion {
             }
         };
         if let Some((mirror_depth, mirror_scale)) = mirror {
-            log_depth.iter_mut().zip(&mirror_depth).for_each(|(a, b)| *a = 0.5 * (*a + b));
-            log_scale.iter_mut().zip(&mirror_scale).for_each(|(a, b)| *a = (0.5 * (a.clamp(-30.0, 30.0).exp() + b.clamp(-30.0, 30.0).exp())).ln());
+            log_depth.par_iter_mut().zip(&mirror_depth).for_each(|(a, b)| *a = 0.5 * (*a + b));
+            log_scale.par_iter_mut().zip(&mirror_scale).for_each(|(a, b)| *a = (0.5 * (a.clamp(-30.0, 30.0).exp() + b.clamp(-30.0, 30.0).exp())).ln());
         }
         let tau = self.config.confidence_tau;
         let (depth, confidence) = rayon::join(
-            || resize_bilinear(&log_depth, l.rw, l.rh, w, h).into_iter().map(|x| inputs.s * x.clamp(-30.0, 30.0).exp()).collect(),
-            || resize_bilinear(&log_scale, l.rw, l.rh, w, h).into_iter().map(|lb| 1.0 - (-tau / lb.clamp(-30.0, 30.0).exp()).exp()).collect(),
+            || resize_bilinear(&log_depth, l.rw, l.rh, w, h).into_par_iter().map(|x| inputs.s * x.clamp(-30.0, 30.0).exp()).collect(),
+            || resize_bilinear(&log_scale, l.rw, l.rh, w, h).into_par_iter().map(|lb| 1.0 - (-tau / lb.clamp(-30.0, 30.0).exp()).exp()).collect(),
         );
         Ok(Proposal { depth: Grid { width: w, height: h, data: depth }, confidence: Grid { width: w, height: h, data: confidence } })
     }
