@@ -65,12 +65,12 @@ pub fn align_scales(proposals: &mut [Proposal], baselines: &[f64]) -> Vec<f64> {
 /// [`CONFIDENT`] where D has depth too (pooled; after [`align_scales`] the proposals share one
 /// scale). `None` with fewer such pixels than [`MIN_OVERLAP_FRACTION`] of the image.
 pub fn factor_to_proposals(depth: &ScalarMap, proposals: &[Proposal]) -> Option<f64> {
-    let mut logs = Vec::with_capacity(proposals.len() * depth.data.len());
-    for p in proposals {
-        let pixels = p.depth.data.iter().zip(&p.confidence.data).zip(&depth.data);
-        logs.extend(pixels.filter(|((d, c), fused)| **d > 0.0 && **c >= CONFIDENT && **fused > 0.0).map(|((d, _), fused)| (d / fused).ln()));
-    }
-    median(logs, min_pixels(depth.data.len())).map(f64::exp)
+    let logs = proposals
+        .iter()
+        .flat_map(|p| p.depth.data.iter().zip(&p.confidence.data).zip(&depth.data))
+        .filter(|((d, c), fused)| **d > 0.0 && **c >= CONFIDENT && **fused > 0.0)
+        .map(|((d, _), fused)| (d / fused).ln());
+    median(logs, proposals.len() * depth.data.len(), min_pixels(depth.data.len())).map(f64::exp)
 }
 
 /// [`MIN_OVERLAP_FRACTION`] of an image of `pixels` pixels, at least 1.
@@ -82,21 +82,23 @@ fn min_pixels(pixels: usize) -> usize {
 /// [`CONFIDENT`], or `None` with fewer than `min_overlap` such pixels.
 fn median_log_ratio(a: &Proposal, b: &Proposal, min_overlap: usize) -> Option<f64> {
     let confident = |p: &Proposal, i: usize| p.depth.data[i] > 0.0 && p.confidence.data[i] >= CONFIDENT;
-    // Room for every pixel up front: a filtered collect regrows the vector, which costs more
-    // than the median's selection.
-    let mut logs = Vec::with_capacity(a.depth.data.len());
-    logs.extend((0..a.depth.data.len()).filter(|&i| confident(a, i) && confident(b, i)).map(|i| (a.depth.data[i] / b.depth.data[i]).ln()));
-    median(logs, min_overlap)
+    let logs = (0..a.depth.data.len())
+        .filter(|&i| confident(a, i) && confident(b, i))
+        .map(|i| (a.depth.data[i] / b.depth.data[i]).ln());
+    median(logs, a.depth.data.len(), min_overlap)
 }
 
-/// The upper median (element n / 2 in sorted order) of `values`, or `None` with fewer than
-/// `min_count` of them.
-pub(crate) fn median(mut values: Vec<f32>, min_count: usize) -> Option<f64> {
-    if values.len() < min_count {
+/// The upper median (element n / 2 in sorted order) of `values`, at most `most` of them,
+/// or `None` with fewer than `min_count`. Room for `most` is reserved up front: collecting a
+/// filtered iterator regrows the vector, which costs more than the selection.
+pub(crate) fn median(values: impl Iterator<Item = f32>, most: usize, min_count: usize) -> Option<f64> {
+    let mut gathered = Vec::with_capacity(most);
+    values.for_each(|x| gathered.push(x));
+    if gathered.len() < min_count {
         return None;
     }
-    let mid = values.len() / 2;
-    let (_, median, _) = values.select_nth_unstable_by(mid, f32::total_cmp);
+    let mid = gathered.len() / 2;
+    let (_, median, _) = gathered.select_nth_unstable_by(mid, f32::total_cmp);
     Some(f64::from(*median))
 }
 

@@ -183,11 +183,12 @@ fn check_model(session: &ort::session::Session, config: &FusionModelConfig) -> s
 /// The scale s of the contract: the median depth of confident slot pixels.
 pub fn proposal_scale(slots: &[Proposal]) -> Option<f32> {
     [0.5f32, 0.05].into_iter().find_map(|threshold| {
-        let mut depths = Vec::with_capacity(slots.iter().map(|p| p.depth.data.len()).sum());
-        for p in slots {
-            depths.extend(p.depth.data.iter().zip(&p.confidence.data).filter(|(d, c)| **d > 0.0 && **c >= threshold).map(|(d, _)| *d));
-        }
-        crate::scale::median(depths, 1).map(|m| m as f32)
+        let depths = slots
+            .iter()
+            .flat_map(|p| p.depth.data.iter().zip(&p.confidence.data))
+            .filter(|(d, c)| **d > 0.0 && **c >= threshold)
+            .map(|(d, _)| *d);
+        crate::scale::median(depths, slots.iter().map(|p| p.depth.data.len()).sum(), 1).map(|m| m as f32)
     })
 }
 
