@@ -93,7 +93,7 @@ fn median_log_ratio(a: &Proposal, b: &Proposal, min_overlap: usize) -> Option<f6
 /// filtered iterator regrows the vector, which costs more than the selection.
 pub(crate) fn median(values: impl Iterator<Item = f32>, most: usize, min_count: usize) -> Option<f64> {
     let mut gathered = Vec::with_capacity(most);
-    values.for_each(|x| gathered.push(x));
+    gathered.extend(values);
     if gathered.len() < min_count {
         return None;
     }
