@@ -20,7 +20,8 @@ use flowdepth::eval::datasets;
 use flowdepth::eval::run::Selection;
 use flowdepth::eval::fusion_data::{self, ExportSettings, ExportSource, PoseNoise};
 use flowdepth::{bench, manifest, outputs, pipeline};
-use flowdepth::pipeline::DEFAULT_POSE_SMOOTHING;
+use flowdepth::api::config::parse_enum;
+use flowdepth::pipeline::{DEFAULT_POSE_SMOOTHING, DEFAULT_SCALE_SOURCES, ScaleFrom};
 
 #[derive(Parser)]
 #[command(name = "flowdepth", version, about = "Dense metric video depth from flow-to-depth proposals")]
@@ -169,6 +170,14 @@ enum BenchCommand {
         /// option `pose_smoothing`; 0: the poses as given).
         #[arg(long, default_value_t = DEFAULT_POSE_SMOOTHING)]
         pose_smoothing: usize,
+        /// Further frames that measure the poses' scale under `--scale-from poses` or
+        /// `combined` (the pipeline option `scale_sources`).
+        #[arg(long, default_value_t = DEFAULT_SCALE_SOURCES)]
+        scale_sources: usize,
+        /// Where the fused depth's metric scale comes from (the pipeline option
+        /// `scale_from`): fusion, poses or combined.
+        #[arg(long, default_value = "fusion", value_parser = parse_enum::<ScaleFrom>)]
+        scale_from: ScaleFrom,
         /// Which frames: the held-out ones, or the validation frames of the training range
         /// (for choosing between models and settings without looking at the held-out ones).
         #[arg(long, value_enum, default_value_t = bench::fusion::Split::Heldout)]
@@ -226,8 +235,8 @@ fn main() -> ExitCode {
             bench::geometry::run(threads, runs).map(|report| print!("{report}"))
         }
         Command::Bench { which: BenchCommand::Flow { data, runs } } => bench::flow::run(&data, threads, runs).map(|_| ()),
-        Command::Bench { which: BenchCommand::Fusion { data, step, sources_per_side, pose_smoothing, split, preset, fusion } } => fusion.fusions(threads, None).and_then(|f| {
-            let settings = bench::fusion::Settings { step: step.max(1), sources_per_side, pose_smoothing, split, preset };
+        Command::Bench { which: BenchCommand::Fusion { data, step, sources_per_side, pose_smoothing, scale_sources, scale_from, split, preset, fusion } } => fusion.fusions(threads, None).and_then(|f| {
+            let settings = bench::fusion::Settings { step: step.max(1), sources_per_side, pose_smoothing, scale_sources, scale_from, split, preset };
             bench::fusion::run(&data, f.network(), &settings).map(|report| print!("{report}"))
         }),
         Command::Bench { which: BenchCommand::Pipeline { runs, fusion } } => fusion.fusions(threads, None).and_then(|f| {

@@ -21,8 +21,8 @@ use crate::fusion::Fusion;
 use crate::grid::{FlowField, Grid, RgbImage, ScalarMap};
 use crate::proposal::{Proposal, TwoView, default_sigma, flow_to_depth};
 use crate::refine::{RefineOptions, Refinement, refine_pose};
-use crate::scale::{align_scales, factor_to_proposals};
-use crate::select::{ScenePreset, Sources, select_sources};
+use crate::scale::{Baseline, PosesScale, align_scales, factor_to_proposals, fit_poses_scale, poses_weight};
+use crate::select::{ScenePreset, Sources, scale_sources, select_sources};
 use crate::trajectory::smooth_poses;
 
 /// One frame of a window: its image, intrinsics and camera-to-world pose.
@@ -53,6 +53,11 @@ pub struct Options {
     /// Refine each relative pose before computing its proposal (paper eq. 4).
     pub refine: bool,
     pub refine_options: RefineOptions,
+    /// Under `scale_from` poses or combined, the most further frames of the window (not
+    /// sources, baseline > T, evenly spaced over the window, [`crate::select::scale_sources`])
+    /// whose proposals only measure the poses' scale ([`crate::scale::fit_poses_scale`]);
+    /// 0: the sources alone.
+    pub scale_sources: usize,
     /// Which fusion combines the proposals; default: the network where one is loaded,
     /// else classical fusion.
     pub fusion: Option<FusionMode>,
@@ -66,6 +71,10 @@ pub struct Options {
 pub const DEFAULT_POSE_SMOOTHING: usize = 0;
 /// The largest `pose_smoothing` accepted.
 pub const MAX_POSE_SMOOTHING: usize = 1000;
+/// The default `scale_sources`.
+pub const DEFAULT_SCALE_SOURCES: usize = 8;
+/// The largest `scale_sources` accepted.
+pub const MAX_SCALE_SOURCES: usize = 64;
 
 /// The source of the fused depth's metric scale.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -76,10 +85,15 @@ pub enum ScaleFrom {
     /// comes from"), which suits poses with noise comparable to the baselines.
     #[default]
     Fusion,
-    /// The fused depth multiplied by [`crate::scale::factor_to_proposals`], so its scale is
-    /// that of the poses' translations: for poses accurate to well below the baseline. The
+    /// The fused depth given the scale of the poses' translations: the flow proposals' scale
+    /// ([`crate::scale::factor_to_proposals`]) as fitted to the window's camera positions
+    /// with `scale_sources` further frames ([`crate::scale::fit_poses_scale`]). The
     /// confidence stays the fusion's.
     Poses,
+    /// The fusion's and the poses' log scales weighted by their inverse variances
+    /// ([`crate::scale::poses_weight`]); the fusion's where the poses' spread is unknown
+    /// (fewer than 3 proposals measured it). The confidence stays the fusion's.
+    Combined,
 }
 
 impl Default for Options {
@@ -92,6 +106,7 @@ impl Default for Options {
             sigma: None,
             refine: true,
             refine_options: RefineOptions::default(),
+            scale_sources: DEFAULT_SCALE_SOURCES,
             fusion: None,
             scale_from: ScaleFrom::Fusion,
         }
@@ -128,6 +143,9 @@ impl Options {
         }
         if self.pose_smoothing > MAX_POSE_SMOOTHING {
             return Err(Error::invalid("options.pose_smoothing", format!("must be at most {MAX_POSE_SMOOTHING} frames, got {}", self.pose_smoothing)));
+        }
+        if self.scale_sources > MAX_SCALE_SOURCES {
+            return Err(Error::invalid("options.scale_sources", format!("must be at most {MAX_SCALE_SOURCES} frames, got {}", self.scale_sources)));
         }
         if let Some(s) = self.sigma && !(s.is_finite() && s > 0.0) {
             return Err(Error::invalid("options.sigma", format!("must be a finite number > 0, got {s}")));
@@ -214,9 +232,12 @@ pub struct TargetResult {
     pub sources: Vec<SourceResult>,
     /// Sigma used for the confidences, pixels.
     pub sigma: f64,
-    /// The factor `depth` was multiplied by to take the poses' scale (`scale_from: poses`);
-    /// `None` when the fusion's own scale stands (the default, or too few confident flow
-    /// pixels to measure it).
+    /// The poses' metric scale of the flow slots as aligned (`scale_from` poses or
+    /// combined, [`crate::scale::fit_poses_scale`]); `None` when not fitted.
+    pub poses_scale: Option<PosesScale>,
+    /// The factor `depth` was multiplied by to take the poses' scale (`scale_from` poses or
+    /// combined); `None` when the fusion's own scale stands (the default, too few confident
+    /// flow pixels to measure it, or combined without the poses' spread).
     pub scale_factor: Option<f64>,
     pub timings: Timings,
 }
@@ -332,66 +353,113 @@ fn estimate_target(
     let (w, h) = (tf.image.width, tf.image.height);
     let sigma = options.sigma.unwrap_or_else(|| default_sigma(w));
     let mut timings = Timings::default();
+    let centres: Vec<_> = poses.iter().map(centre).collect();
+    let aligning = options.refine && options.refine_options.align_scales;
+    let fitting = aligning && options.scale_from != ScaleFrom::Fusion;
+    let scale_frames = if fitting { scale_sources(&centres, target, options.threshold_m(), &sources, options.scale_sources) } else { Vec::new() };
     let mut flow_slots = Vec::new();
     let mut results = Vec::new();
     for (source, direction) in sources.back.iter().map(|&s| (s, Direction::Back)).chain(sources.fwd.iter().map(|&s| (s, Direction::Fwd))) {
-        let sf = &frames[source];
-        let t_ts_initial = relative_pose(&poses[target], &poses[source]);
-        let prior = PosePrior { k_target: tf.intrinsics, k_source: sf.intrinsics, t_ts: t_ts_initial };
-        let clock = Instant::now();
-        let flow = flows.flow(frames, target, source, &prior)?;
-        check_flow(&flow, tf, sf)?;
-        timings.flow_ms += ms_since(clock);
-        let clock = Instant::now();
-        let refinement = if options.refine {
-            Some(refine_pose(&flow, &tf.intrinsics, &sf.intrinsics, &t_ts_initial, sigma, &options.refine_options)?)
-        } else {
-            None
-        };
-        timings.refine_ms += ms_since(clock);
-        let t_ts = refinement.map_or(t_ts_initial, |r| r.t_ts);
-        let clock = Instant::now();
-        let proposal = flow_to_depth(&flow, &TwoView { k_target: &tf.intrinsics, k_source: &sf.intrinsics, t_ts: &t_ts }, sigma);
-        timings.proposal_ms += ms_since(clock);
+        let (proposal, t_ts_initial, refinement) = two_view(frames, poses, target, source, options, sigma, flows, &mut timings)?;
         let valid = proposal.depth.data.iter().filter(|&&d| d > 0.0).count();
         results.push(SourceResult {
             index: source,
             direction,
-            baseline_m: (centre(&poses[source]) - centre(&poses[target])).norm(),
+            baseline_m: (centres[source] - centres[target]).norm(),
             t_ts_initial,
-            t_ts,
+            t_ts: refinement.map_or(t_ts_initial, |r| r.t_ts),
             refinement,
             valid_fraction: valid as f64 / (w * h).max(1) as f64,
         });
         flow_slots.push(proposal);
     }
+    // A further frame whose flow or refinement fails only leaves the fit.
+    let scale_only: Vec<(Proposal, Baseline)> = scale_frames
+        .iter()
+        .filter_map(|&s| two_view(frames, poses, target, s, options, sigma, flows, &mut timings).ok())
+        .map(|(proposal, t_ts_initial, refinement)| (proposal, Baseline::new(&t_ts_initial, &refinement.map_or(t_ts_initial, |r| r.t_ts))))
+        .collect();
     // Flow proposals by increasing baseline, then the external ones.
     let mut by_baseline: Vec<(usize, Proposal)> = flow_slots.into_iter().enumerate().collect();
     by_baseline.sort_by(|a, b| results[a.0].baseline_m.total_cmp(&results[b.0].baseline_m));
     let (order, mut slots): (Vec<usize>, Vec<Proposal>) = by_baseline.into_iter().unzip();
-    if options.refine && options.refine_options.align_scales {
+    let mut poses_scale = None;
+    if aligning {
         let clock = Instant::now();
-        let baselines: Vec<f64> = order.iter().map(|&i| results[i].baseline_m).collect();
-        for (&i, factor) in order.iter().zip(align_scales(&mut slots, &baselines)) {
-            results[i].t_ts.translation.vector *= factor;
+        // The poses' scale is fitted to the proposals as flow-to-depth made them.
+        if fitting {
+            let baselines: Vec<Baseline> = order.iter().map(|&i| Baseline::new(&results[i].t_ts_initial, &results[i].t_ts)).collect();
+            poses_scale = fit_poses_scale(&slots, &baselines, &scale_only);
         }
+        let baselines: Vec<f64> = order.iter().map(|&i| results[i].baseline_m).collect();
+        let factors = align_scales(&mut slots, &baselines);
+        for (&i, factor) in order.iter().zip(&factors) {
+            results[i].t_ts.translation.vector *= *factor;
+        }
+        // Relative to the slots as aligned.
+        poses_scale = poses_scale.map(|p| PosesScale { gamma: p.gamma / factors[0], ..p });
         timings.refine_ms += ms_since(clock);
     }
     let flow_count = slots.len();
     slots.extend(external.iter().map(ExternalProposal::to_slot));
     let clock = Instant::now();
-    let Proposal { mut depth, confidence } = fusion.fuse(&tf.image, &slots)?;
-    let scale_factor = match options.scale_from {
+    let (Proposal { depth, confidence }, scale_factor) = fuse_slots(fusion, &tf.image, &slots, flow_count, options.scale_from, poses_scale)?;
+    timings.fusion_ms = ms_since(clock);
+    timings.total_ms = ms_since(started);
+    Ok(TargetResult { index: target, depth, confidence, fusion: fusion.mode(), slots, sources: results, sigma, poses_scale, scale_factor, timings })
+}
+
+/// Fuses a target's `slots` (the first `flow_count` of them flow proposals) and gives the
+/// fused depth the scale `scale_from` says (`poses_scale`: the fit, where there is one);
+/// returns the factor applied.
+pub fn fuse_slots(fusion: &dyn Fusion, image: &RgbImage, slots: &[Proposal], flow_count: usize, scale_from: ScaleFrom, poses_scale: Option<PosesScale>) -> Result<(Proposal, Option<f64>)> {
+    let mut fused = fusion.fuse(image, slots)?;
+    // The fitted scale where there is one, else the slots' own.
+    let to_poses = || factor_to_proposals(&fused.depth, &slots[..flow_count]).map(|f| f * poses_scale.map_or(1.0, |p| p.gamma));
+    let scale_factor = match scale_from {
         ScaleFrom::Fusion => None,
-        ScaleFrom::Poses => factor_to_proposals(&depth, &slots[..flow_count]),
+        ScaleFrom::Poses => to_poses(),
+        ScaleFrom::Combined => Some(poses_weight(poses_scale.and_then(|p| p.ln_std))).filter(|&w| w > 0.0).and_then(|w| to_poses().map(|f| f.powf(w))),
     };
     if let Some(factor) = scale_factor {
         let factor = factor as f32;
-        depth.data.iter_mut().for_each(|d| *d *= factor);
+        fused.depth.data.iter_mut().for_each(|d| *d *= factor);
     }
-    timings.fusion_ms = ms_since(clock);
-    timings.total_ms = ms_since(started);
-    Ok(TargetResult { index: target, depth, confidence, fusion: fusion.mode(), slots, sources: results, sigma, scale_factor, timings })
+    Ok((fused, scale_factor))
+}
+
+/// The flow-to-depth proposal of `target` from `source` (flow, refinement when on, paper
+/// eq. 2-3), with the initial relative pose and the refinement; adds its stage times.
+#[allow(clippy::too_many_arguments)]
+fn two_view(
+    frames: &[Frame],
+    poses: &[Pose],
+    target: usize,
+    source: usize,
+    options: &Options,
+    sigma: f64,
+    flows: &dyn FlowProvider,
+    timings: &mut Timings,
+) -> Result<(Proposal, Pose, Option<Refinement>)> {
+    let (tf, sf) = (&frames[target], &frames[source]);
+    let t_ts_initial = relative_pose(&poses[target], &poses[source]);
+    let prior = PosePrior { k_target: tf.intrinsics, k_source: sf.intrinsics, t_ts: t_ts_initial };
+    let clock = Instant::now();
+    let flow = flows.flow(frames, target, source, &prior)?;
+    check_flow(&flow, tf, sf)?;
+    timings.flow_ms += ms_since(clock);
+    let clock = Instant::now();
+    let refinement = if options.refine {
+        Some(refine_pose(&flow, &tf.intrinsics, &sf.intrinsics, &t_ts_initial, sigma, &options.refine_options)?)
+    } else {
+        None
+    };
+    timings.refine_ms += ms_since(clock);
+    let t_ts = refinement.map_or(t_ts_initial, |r| r.t_ts);
+    let clock = Instant::now();
+    let proposal = flow_to_depth(&flow, &TwoView { k_target: &tf.intrinsics, k_source: &sf.intrinsics, t_ts: &t_ts }, sigma);
+    timings.proposal_ms += ms_since(clock);
+    Ok((proposal, t_ts_initial, refinement))
 }
 
 /// External proposals must have the target's size, depths finite and >= 0, confidences

@@ -12,9 +12,24 @@
 //! variance of a scale error from independent position noise of each camera). The
 //! window's poses still set that common scale; only the proposals' disagreement goes.
 //! Depth and translation scale together, so confidences stay as they are.
-//! [`factor_to_proposals`] gives a fused depth that common scale afterwards (the pipeline
-//! option `scale_from: poses`): the network sets its own scale otherwise.
+//!
+//! [`fit_poses_scale`] estimates the metric scale itself from the window's camera positions
+//! (the pipeline options `scale_from: poses` and `combined`), with further frames of the
+//! window whose proposals fill no slot ([`crate::select::scale_sources`]). With the ratio
+//! r_i = ln(d_i / d_0) measured as above, a_i = |seen_i| exp(-r_i) is source i's distance at
+//! the first proposal's scale (|seen_i| from the poses; its noise scales d_i alike, so it
+//! cancels), and the true source centre is gamma a_i u_i (u_i: the refined direction). The
+//! least-squares fit of gamma a_i u_i to the seen centres, gamma = sum a_i (u_i . seen_i) /
+//! sum a_i^2, uses only each position's noise along u_i, weighted by squared distance; its
+//! residuals give the standard deviation of ln gamma. With exactly 1 deg / 5 cm of noise on
+//! each source, simulated on the camera centres of 7-Scenes redkitchen 200-299 (exact
+//! ratios), the log scale error's rms is 0.19 from the target's one or two sources and
+//! 0.02 with the 8 farthest frames. [`factor_to_proposals`] gives a fused depth the
+//! proposals' scale afterwards: the network sets its own scale otherwise.
 
+use nalgebra::Vector3;
+
+use crate::camera::Pose;
 use crate::grid::ScalarMap;
 use crate::proposal::Proposal;
 
@@ -24,6 +39,22 @@ pub const CONFIDENT: f32 = 0.5;
 /// Fewest pixels, as a fraction of the image, that two proposals must share confidently
 /// for their ratio to be measured; a proposal with less overlap keeps its scale.
 pub const MIN_OVERLAP_FRACTION: f64 = 0.01;
+
+/// Where a flow proposal's source camera lies, seen from the target: the source centre in
+/// the target camera frame by the window's poses (the initial relative pose, metres) and the
+/// unit direction towards it by the refined pose.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Baseline {
+    pub seen: Vector3<f64>,
+    pub direction: Vector3<f64>,
+}
+
+impl Baseline {
+    pub fn new(t_ts_initial: &Pose, t_ts_refined: &Pose) -> Self {
+        let direction = t_ts_refined.inverse().translation.vector.try_normalize(f64::EPSILON).unwrap_or_else(Vector3::zeros);
+        Baseline { seen: t_ts_initial.inverse().translation.vector, direction }
+    }
+}
 
 /// Rescales the depths of `proposals` (flow proposals of one target, by increasing
 /// baseline; `baselines` their baselines in metres) to a common scale, as the module says.
@@ -57,6 +88,56 @@ pub fn align_scales(proposals: &mut [Proposal], baselines: &[f64]) -> Vec<f64> {
         }
     }
     factors
+}
+
+/// The poses' metric scale of a target's flow proposals, fitted by [`fit_poses_scale`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PosesScale {
+    /// The factor that gives the first proposal, as flow-to-depth made it, the fitted scale.
+    pub gamma: f64,
+    /// The standard deviation of ln gamma, from the spread of the measurements about the
+    /// fit; `None` with fewer than 3 measurements.
+    pub ln_std: Option<f64>,
+}
+
+/// Fits the scale of `proposals` (before [`align_scales`]; `baselines` their source
+/// cameras) and of `scale_only` (proposals of further frames, which fill no slot) to the
+/// window's camera positions, as the module says; `None` with fewer than 2 proposals that
+/// overlap the first.
+pub fn fit_poses_scale(proposals: &[Proposal], baselines: &[Baseline], scale_only: &[(Proposal, Baseline)]) -> Option<PosesScale> {
+    assert_eq!(proposals.len(), baselines.len(), "one baseline per proposal");
+    let reference = proposals.first()?;
+    let min_overlap = min_pixels(reference.depth.data.len());
+    // (a_i, u_i . seen_i): a_i = |seen_i| d_0 / d_i is the source's distance at the first
+    // proposal's scale, free of the position noise (it scales d_i and |seen_i| alike).
+    let measured: Vec<(f64, f64)> = std::iter::once(Some(0.0))
+        .chain(proposals[1..].iter().map(|p| median_log_ratio(p, reference, min_overlap)))
+        .zip(baselines)
+        .chain(scale_only.iter().map(|(p, b)| (median_log_ratio(p, reference, min_overlap), b)))
+        .filter_map(|(r, b)| r.map(|r| (b.seen.norm() * (-r).exp(), b.direction.dot(&b.seen))))
+        .collect();
+    let (sum_aa, sum_ap) = measured.iter().fold((0.0, 0.0), |(aa, ap), (a, p)| (aa + a * a, ap + a * p));
+    let gamma = sum_ap / sum_aa;
+    if measured.len() < 2 || !(gamma > 0.0 && gamma.is_finite()) {
+        return None;
+    }
+    let ln_std = (measured.len() > 2).then(|| {
+        let residual: f64 = measured.iter().map(|(a, p)| (p - gamma * a).powi(2)).sum();
+        (residual / (measured.len() - 1) as f64 / (gamma * gamma * sum_aa)).sqrt()
+    });
+    Some(PosesScale { gamma, ln_std })
+}
+
+/// The standard deviation of the fusion network's log scale on views it was not trained
+/// on: the rms of the shipped model's per-image median ln(D / D_gt) over the validation
+/// frames of `bench fusion --split validation` (7-Scenes 0.077, ICL-NUIM 0.020).
+pub const NETWORK_LN_STD: f64 = 0.06;
+
+/// The weight of the poses' scale in [`crate::pipeline::ScaleFrom::Combined`]: the inverse
+/// variance share of the poses' log scale (standard deviation `ln_std`) against the
+/// fusion's [`NETWORK_LN_STD`]; 0 where the poses' spread is unknown.
+pub fn poses_weight(ln_std: Option<f64>) -> f64 {
+    ln_std.map_or(0.0, |s| NETWORK_LN_STD.powi(2) / (NETWORK_LN_STD.powi(2) + s * s))
 }
 
 /// The factor that gives a fused `depth` the scale of the target's flow `proposals`, that
@@ -110,6 +191,47 @@ mod tests {
     fn proposal(depth: Vec<f32>, confidence: Vec<f32>) -> Proposal {
         let n = depth.len();
         Proposal { depth: Grid { width: n, height: 1, data: depth }, confidence: Grid { width: n, height: 1, data: confidence } }
+    }
+
+    /// A proposal as flow-to-depth makes it from the refined direction and the seen
+    /// translation: the truth times |seen| / |true|.
+    fn from_source(truth: &[f32], true_centre: Vector3<f64>, noise: Vector3<f64>) -> (Proposal, Baseline) {
+        let seen = true_centre + noise;
+        let scale = (seen.norm() / true_centre.norm()) as f32;
+        (proposal(truth.iter().map(|d| scale * d).collect(), vec![0.9; truth.len()]), Baseline { seen, direction: true_centre.normalize() })
+    }
+
+    #[test]
+    fn the_poses_scale_counts_position_noise_along_the_refined_directions_only() {
+        let truth: Vec<f32> = (0..200).map(|i| 1.0 + i as f32 / 100.0).collect();
+        let centres = [Vector3::new(0.12, 0.0, 0.0), Vector3::new(-0.1, 0.05, 0.2), Vector3::new(0.0, 0.4, 0.0), Vector3::new(0.3, 0.0, 0.3)];
+        let noises = [Vector3::new(-0.03, 0.04, 0.0), Vector3::new(0.02, -0.01, 0.03), Vector3::new(0.05, -0.02, 0.01), Vector3::new(0.0, 0.01, -0.04)];
+        let made: Vec<_> = centres.iter().zip(&noises).map(|(c, n)| from_source(&truth, *c, *n)).collect();
+        // Two slots (the second unconfident and wrong on a quarter of its pixels, which the
+        // median must ignore) and two further frames.
+        let mut slots = vec![made[0].0.clone(), made[1].0.clone()];
+        slots[1].depth.data[..50].fill(9.0);
+        slots[1].confidence.data[..50].fill(0.1);
+        let fit = fit_poses_scale(&slots, &[made[0].1, made[1].1], &made[2..]).expect("a fit");
+        // gamma d_0 = truth x (1 + sum |C| (u . n) / sum |C|^2).
+        let (num, den) = centres.iter().zip(&noises).fold((0.0, 0.0), |(a, b), (c, n)| (a + c.norm() * c.normalize().dot(n), b + c.norm_squared()));
+        let want = 1.0 + num / den;
+        let got = fit.gamma * (centres[0] + noises[0]).norm() / 0.12;
+        assert!((got - want).abs() < 1e-5, "{got} against {want}");
+        // The residuals' spread: u . n - (gamma a - |C|) per source, over sum |C|^2.
+        let residual: f64 = centres.iter().zip(&noises).map(|(c, n)| (c.normalize().dot(n) - (want - 1.0) * c.norm()).powi(2)).sum();
+        let sd = (residual / 3.0 / (want * want * den)).sqrt();
+        assert!((fit.ln_std.expect("4 measurements") - sd).abs() < 1e-4, "{:?} against {sd}", fit.ln_std);
+        // Noise across the directions changes nothing; with 2 measurements there is no spread.
+        let across = [Vector3::new(0.0, 0.03, -0.02), Vector3::new(0.04, 0.08, 0.0)];
+        let made: Vec<_> = centres.iter().zip(&across).map(|(c, n)| from_source(&truth, *c, *n)).collect();
+        let fit = fit_poses_scale(&[made[0].0.clone()], &[made[0].1], &made[1..]).expect("a fit");
+        assert!((fit.gamma * (centres[0] + across[0]).norm() / 0.12 - 1.0).abs() < 1e-5, "{fit:?}");
+        assert_eq!(fit.ln_std, None);
+        // One proposal alone, or none overlapping it: no fit.
+        assert_eq!(fit_poses_scale(&[made[0].0.clone()], &[made[0].1], &[]), None);
+        let blind = (proposal(vec![1.0; 200], vec![0.0; 200]), made[1].1);
+        assert_eq!(fit_poses_scale(&[made[0].0.clone()], &[made[0].1], &[blind]), None);
     }
 
     #[test]

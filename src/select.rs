@@ -79,6 +79,25 @@ pub fn select_sources(centres: &[Vector3<f64>], target: usize, threshold_m: f64,
     Sources { back: side(&mut (0..target).rev()), fwd: side(&mut (target + 1..centres.len())) }
 }
 
+/// Up to `max` frames of a window, besides the target and its `sources`, whose baseline
+/// exceeds `threshold_m`, evenly spaced over them in window order (first and last
+/// included): the frames that only measure the poses' scale of the target's proposals
+/// ([`crate::scale::align_scales`]).
+pub fn scale_sources(centres: &[Vector3<f64>], target: usize, threshold_m: f64, sources: &Sources, max: usize) -> Vec<usize> {
+    let origin = centres[target];
+    let candidates: Vec<usize> = (0..centres.len())
+        .filter(|&i| i != target && !sources.frames().any(|s| s == i) && (centres[i] - origin).norm() > threshold_m)
+        .collect();
+    if candidates.len() <= max {
+        return candidates;
+    }
+    match max {
+        0 => Vec::new(),
+        1 => vec![candidates[candidates.len() / 2]],
+        _ => (0..max).map(|k| candidates[k * (candidates.len() - 1) / (max - 1)]).collect(),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -96,6 +115,19 @@ mod tests {
         // Strictly greater: a baseline equal to T does not qualify.
         assert_eq!(select_sources(&line(&[0.0, 1.0]), 0, 1.0, 1), Sources::default());
         assert_eq!(select_sources(&c, 3, 0.8, 1).frames().collect::<Vec<_>>(), vec![0, 5]);
+    }
+
+    #[test]
+    fn scale_sources_are_further_frames_past_the_threshold_evenly_spaced() {
+        let c = line(&[0.0, 0.3, 0.7, 1.0, 1.3, 1.5, 2.1, 2.4, 3.2]);
+        let sources = select_sources(&c, 3, 0.4, 1);
+        assert_eq!(sources, Sources { back: vec![1], fwd: vec![5] });
+        // Past 0.4 m from frame 3 and not sources: 0, 6, 7, 8.
+        assert_eq!(scale_sources(&c, 3, 0.4, &sources, 8), vec![0, 6, 7, 8]);
+        assert_eq!(scale_sources(&c, 3, 0.4, &sources, 3), vec![0, 6, 8]);
+        assert_eq!(scale_sources(&c, 3, 0.4, &sources, 2), vec![0, 8]);
+        assert_eq!(scale_sources(&c, 3, 0.4, &sources, 1), vec![7]);
+        assert!(scale_sources(&c, 3, 0.4, &sources, 0).is_empty());
     }
 
     #[test]

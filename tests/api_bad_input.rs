@@ -173,6 +173,7 @@ fn cases() -> Vec<Case> {
         }), 400, &["flows[0]", "target and source are both frame 1"]),
         json_case("unknown enum value", with(base(), |r| r["options"]["fusion"] = json!("magic")), 400, &["options.fusion", "unknown variant `magic`"]),
         json_case("unknown scale source", with(base(), |r| r["options"]["scale_from"] = json!("gps")), 400, &["options.scale_from", "unknown variant `gps`"]),
+        json_case("too many scale sources", with(base(), |r| r["options"]["scale_sources"] = json!(65)), 400, &["options.scale_sources", "must be at most 64 frames, got 65"]),
         json_case("unknown map encoding", with(base(), |r| {
             r["proposals"] = json!([{"target": 1, "depth": {"data": "", "encoding": "tiff"}}]);
         }), 400, &["proposals[0].depth.encoding", "unknown variant `tiff`"]),
@@ -245,7 +246,8 @@ fn cases() -> Vec<Case> {
         grpc_case("gRPC: missing pose", with_pb(base_pb(), |r| r.frames[0].pose = None), bad, &["frames[0].pose", "missing"]),
         grpc_case("gRPC: missing image", with_pb(base_pb(), |r| r.frames[1].image = None), bad, &["frames[1].image", "missing"]),
         grpc_case("gRPC: unknown enum value", with_pb(base_pb(), |r| r.options.as_mut().unwrap().fusion = 42), bad, &["options.fusion", "unknown enum value 42"]),
-        grpc_case("gRPC: unknown scale source", with_pb(base_pb(), |r| r.options.as_mut().unwrap().scale_from = 3), bad, &["options.scale_from", "unknown enum value 3"]),
+        grpc_case("gRPC: unknown scale source", with_pb(base_pb(), |r| r.options.as_mut().unwrap().scale_from = 4), bad, &["options.scale_from", "unknown enum value 4"]),
+        grpc_case("gRPC: too many scale sources", with_pb(base_pb(), |r| r.options.as_mut().unwrap().scale_sources = Some(65)), bad, &["options.scale_sources", "must be at most 64 frames, got 65"]),
         grpc_case("gRPC: unknown pose convention", with_pb(base_pb(), |r| r.frames[0].pose.as_mut().unwrap().convention = 7), bad, &["frames[0].pose.convention", "unknown enum value 7"]),
         grpc_case("gRPC: raw image without pixel format", with_pb(base_pb(), |r| {
             r.frames[0].image = Some(pb::Image { kind: Some(pb::image::Kind::Raw(pb::RawImage { data: vec![0u8; 48 * 36].into(), width: 48, height: 36, format: 0 })) });

@@ -13,7 +13,8 @@ use flowdepth::fusion::classical::ClassicalFusion;
 use flowdepth::fusion::onnx::{OnnxFusion, OnnxFusionOptions};
 use flowdepth::fusion::{Fusion, FusionMode, Fusions};
 use flowdepth::grid::{Grid, ScalarMap};
-use flowdepth::pipeline::{ExternalProposal, Frame, Options, Request, ScaleFrom, SourceResult, TargetResult, estimate};
+use flowdepth::pipeline::{ExternalProposal, Frame, MAX_SCALE_SOURCES, Options, Request, ScaleFrom, SourceResult, TargetResult, estimate};
+use flowdepth::scale::poses_weight;
 use flowdepth::proposal::Proposal;
 use flowdepth::refine::RefineOptions;
 use flowdepth::select::ScenePreset;
@@ -208,6 +209,31 @@ fn smoothed_poses_undo_most_of_independent_pose_noise() {
     }
     let e = Options { pose_smoothing: 1001, ..opts }.validate().unwrap_err().to_string();
     assert!(e.contains("options.pose_smoothing: must be at most 1000 frames, got 1001"), "{e}");
+}
+
+/// Under the benches' pose noise (every frame but the target moved by exactly 1 deg / 5 cm),
+/// further frames of the window bring the poses' scale of the fused depth nearer the truth
+/// than the target's two sources alone; more than `MAX_SCALE_SOURCES` is a clear error.
+#[test]
+fn further_frames_fit_the_poses_scale() {
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let (frames, depths) = flowdepth::eval::fusion_data::synthetic_sequence(&mut rng, ScenePreset::Indoor, 160, 120, 25);
+    let noise = PoseNoise { rotation_deg: 1.0, translation_m: 0.05 };
+    let target = 12;
+    let mut errors = [0.0; 2];
+    for _ in 0..6 {
+        let noisy = perturb_frames(&frames, target, &noise, true, &mut rng);
+        for (k, scale_sources) in [0, 8].into_iter().enumerate() {
+            let opts = Options { scale_from: ScaleFrom::Poses, scale_sources, ..options(FusionMode::Classical) };
+            let request = Request { frames: &noisy, targets: Some(&[target]), options: &opts, external: &BTreeMap::new() };
+            let r = estimate(&request, &BuiltinFlow::new(Preset::Fast), &Fusions::new(None)).unwrap().remove(0);
+            let dense = Proposal { depth: r.depth.clone(), confidence: Grid::filled(r.depth.width, r.depth.height, 1.0) };
+            errors[k] += median_log_error(std::slice::from_ref(&dense), &depths[target]).abs();
+        }
+    }
+    assert!(errors[1] < 0.6 * errors[0], "summed |ln scale error| with 0 and 8 further frames: {errors:?}");
+    let e = Options { scale_sources: MAX_SCALE_SOURCES + 1, ..Options::default() }.validate().unwrap_err().to_string();
+    assert!(e.contains("options.scale_sources: must be at most 64 frames, got 65"), "{e}");
 }
 
 /// What the test models compute from slot 0's depth `depth` (`w` x `h`) at network
@@ -420,13 +446,23 @@ fn scale_from_poses_gives_the_fused_depth_the_proposals_scale() {
     let own = run(ScaleFrom::Fusion);
     let poses = run(ScaleFrom::Poses);
     assert_eq!(own.scale_factor, None);
+    assert_eq!(own.poses_scale, None, "no fit without scale_from poses or combined");
     let factor = poses.scale_factor.expect("a factor");
     // The median ln(d / D) over the confident pixels of the two flow proposals (not the
-    // external one, slot 2).
+    // external one, slot 2), less the fitted scale's log.
     let median_log = |r: &TargetResult| median_log_error(&r.slots[..2], &r.depth);
+    let gamma = poses.poses_scale.expect("a fit").gamma;
     assert!(median_log(&own).abs() > 0.5, "the test needs a fusion off the proposals' scale: {}", median_log(&own));
-    assert!(median_log(&poses).abs() < 1e-4, "{}", median_log(&poses));
-    assert!((factor.ln() - median_log(&own)).abs() < 1e-4, "factor {factor}");
+    assert!((median_log(&poses) + gamma.ln()).abs() < 1e-4, "{} against ln gamma {}", median_log(&poses), gamma.ln());
+    assert!((factor.ln() - median_log(&own) - gamma.ln()).abs() < 1e-4, "factor {factor}");
+    // Combined: the poses' log factor times its inverse-variance weight (the fit's spread is
+    // known: the 5-frame window gives the two sources and up to two further frames).
+    let combined = run(ScaleFrom::Combined);
+    let w = poses_weight(combined.poses_scale.expect("a fit").ln_std);
+    match combined.scale_factor {
+        Some(f) => assert!(w > 0.0 && (f.ln() - w * factor.ln()).abs() < 1e-4, "combined factor {f}, weight {w}"),
+        None => assert_eq!(w, 0.0),
+    }
     for (a, b) in poses.depth.data.iter().zip(&own.depth.data) {
         assert!((a - b * factor as f32).abs() <= 1e-5 * a.max(1.0));
     }

@@ -110,6 +110,7 @@ pub fn options(o: Option<pb::Options>) -> Result<(Options, FlowChoice, OutputSpe
         },
         sources_per_side: o.sources_per_side.map_or(Options::default().sources_per_side, |n| n as usize),
         pose_smoothing: o.pose_smoothing.map_or(Options::default().pose_smoothing, |n| n as usize),
+        scale_sources: o.scale_sources.map_or(Options::default().scale_sources, |n| n as usize),
         sigma: o.sigma,
         refine: o.refine.unwrap_or(true),
         refine_options: RefineOptions {
@@ -128,6 +129,7 @@ pub fn options(o: Option<pb::Options>) -> Result<(Options, FlowChoice, OutputSpe
         scale_from: match enum_value::<pb::ScaleFrom>("options.scale_from", o.scale_from)? {
             pb::ScaleFrom::Unspecified | pb::ScaleFrom::Fusion => ScaleFrom::Fusion,
             pb::ScaleFrom::Poses => ScaleFrom::Poses,
+            pb::ScaleFrom::Combined => ScaleFrom::Combined,
         },
     };
     let flow = FlowChoice {

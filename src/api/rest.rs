@@ -92,10 +92,15 @@ pub struct OptionsDoc {
     pub refine_options: Option<serde_json::Value>,
     /// `none`, `classical` or `onnx`; default: the network where loaded, else classical.
     pub fusion: Option<String>,
-    /// Where the fused depth's metric scale comes from: `fusion` (default: the fusion's own)
-    /// or `poses` (the fused depth rescaled to the flow proposals', i.e. to the poses'
-    /// translations; for poses accurate to well below the baseline).
+    /// Where the fused depth's metric scale comes from: `fusion` (default: the fusion's
+    /// own), `poses` (the flow proposals' scale fitted to the window's camera positions with
+    /// `scale_sources` further frames) or `combined` (the two log scales weighted by their
+    /// inverse variances).
     pub scale_from: Option<String>,
+    /// Under `scale_from` poses or combined, the most further frames of the window (not
+    /// sources, baseline > T, evenly spaced) whose proposals only measure the poses' scale
+    /// (default 8; 0: the sources alone; at most 64).
+    pub scale_sources: Option<usize>,
 }
 
 #[derive(Debug, Clone, Copy, Deserialize, Serialize, ToSchema)]

@@ -21,7 +21,9 @@
 //!   appearance (read the median-scaled columns for depth up to scale).
 //!
 //! Refinement, unless said, is the posterior with a rotation prior of standard deviation
-//! 1 deg, the noise the bench applies (see [`crate::refine`]).
+//! 1 deg, the noise the bench applies (see [`crate::refine`]). `--scale-from poses` or
+//! `combined` gives every fused row the scale the pipeline option does (with
+//! `--scale-sources` further frames, [`crate::scale::fit_poses_scale`]).
 //!
 //! Also the mean abs_rel of the network's pixels by decile of its fused confidence, metric
 //! and with each image median-scaled first (the part of the error the confidence ranks
@@ -29,6 +31,7 @@
 
 use std::collections::HashMap;
 use std::fmt::Write as _;
+use std::ops::Range;
 use std::path::Path;
 use std::sync::Mutex;
 
@@ -45,7 +48,7 @@ use crate::fusion::classical::ClassicalFusion;
 use crate::fusion::onnx::OnnxFusion;
 use crate::fusion::{BestProposal, Fusion, Fusions, FusionMode};
 use crate::grid::{FlowField, Grid, ScalarMap};
-use crate::pipeline::{DEFAULT_POSE_SMOOTHING, ExternalProposal, Frame, Options};
+use crate::pipeline::{DEFAULT_POSE_SMOOTHING, ExternalProposal, Frame, Options, ScaleFrom, TargetResult, fuse_slots};
 use crate::proposal::Proposal;
 use crate::refine::RefineOptions;
 
@@ -116,6 +119,10 @@ pub enum Split {
     /// The validation targets of the training export (`training/splits.py`): 7-Scenes
     /// 180-199 and ICL-NUIM 130-149, sources among 140-199 and 90-149 (training range).
     Validation,
+    /// Targets inside the training ranges with frames on both sides: 7-Scenes 110-129 and
+    /// ICL-NUIM 95-114, sources among 85-154 and 70-139 (trained on: for pipeline changes
+    /// that video targets, unlike the validation ones at the ranges' ends, exercise).
+    Inside,
 }
 
 /// What the bench runs.
@@ -126,6 +133,10 @@ pub struct Settings {
     pub sources_per_side: usize,
     /// The pipeline's `pose_smoothing`.
     pub pose_smoothing: usize,
+    /// The pipeline's `scale_sources`.
+    pub scale_sources: usize,
+    /// The pipeline's `scale_from`, for every fused row.
+    pub scale_from: ScaleFrom,
     pub split: Split,
     /// Built-in flow preset of the proposals.
     pub preset: Preset,
@@ -163,8 +174,8 @@ fn masked(p: &Proposal, threshold: f32) -> ScalarMap {
     Grid { width: p.depth.width, height: p.depth.height, data: p.depth.data.iter().zip(&p.confidence.data).map(|(&d, &c)| if c >= threshold { d } else { 0.0 }).collect() }
 }
 
-/// Scores the targets `first..` (every `settings.step`-th) of a sequence.
-fn evaluate(sequence: &Sequence, first: usize, settings: &Settings, flow: &dyn FlowEstimator, network: Option<&OnnxFusion>, seed: u64) -> Result<Scores> {
+/// Scores the `targets` (every `settings.step`-th) of a sequence.
+fn evaluate(sequence: &Sequence, targets: Range<usize>, settings: &Settings, flow: &dyn FlowEstimator, network: Option<&OnnxFusion>, seed: u64) -> Result<Scores> {
     let frames = sequence.frames.iter().map(|f| f.load()).collect::<Result<Vec<_>>>()?;
     let metrics = EvalSettings::indoor();
     let noise = NOISE;
@@ -175,45 +186,53 @@ fn evaluate(sequence: &Sequence, first: usize, settings: &Settings, flow: &dyn F
     let mut scores = Scores { rows: vec![Vec::new(); ROWS.len()], coverage: Vec::new(), dense: vec![true; ROWS.len()], deciles: vec![(0.0, 0.0, 0); 10] };
     // (confidence, abs_rel, median-scaled abs_rel) of every scored pixel.
     let mut all_conf: Vec<(f32, f32, f32)> = Vec::new();
-    for t in (first..frames.len()).step_by(settings.step) {
+    for t in targets.step_by(settings.step) {
         let noisy = perturb_frames(&frames, t, &noise, true, &mut rng);
         let Some(gt) = sequence.frames[t].ground_truth(frames[t].image.width, frames[t].image.height)? else { continue };
-        let run = |refine: bool, rotation_prior_deg: Option<f64>, align_scales: bool, external: Vec<ExternalProposal>| -> Result<Option<Vec<Proposal>>> {
+        let run = |refine: bool, rotation_prior_deg: Option<f64>, align_scales: bool, external: Vec<ExternalProposal>| -> Result<Option<TargetResult>> {
             let refine_options = RefineOptions { rotation_prior_deg, align_scales, ..RefineOptions::default() };
             let options = Options {
                 scene: sequence.scene,
                 sources_per_side: settings.sources_per_side,
                 pose_smoothing: settings.pose_smoothing,
+                scale_sources: settings.scale_sources,
+                scale_from: settings.scale_from,
                 refine,
                 refine_options,
                 fusion: Some(FusionMode::None),
                 ..Options::default()
             };
-            Ok(estimate_one(&noisy, t, &options, &flows, &none, external)?.map(|r| r.slots))
+            estimate_one(&noisy, t, &options, &flows, &none, external)
         };
-        let Some(slots) = run(true, Some(NOISE.rotation_deg), true, Vec::new())? else { continue };
+        // A fused row of a run's slots, with the scale `scale_from` gives it.
+        let fused = |fusion: &dyn Fusion, r: &TargetResult| fuse_slots(fusion, &frames[t].image, &r.slots, r.sources.len(), settings.scale_from, r.poses_scale).map(|f| f.0);
+        let Some(refined) = run(true, Some(NOISE.rotation_deg), true, Vec::new())? else { continue };
+        let slots = &refined.slots;
         let image = &frames[t].image;
         let best = slots.iter().max_by_key(|p| p.confidence.data.iter().filter(|&&c| c >= 0.5).count()).cloned().unwrap_or_else(|| BestProposal.fuse(image, &[]).expect("empty fuse"));
         let best_depth = masked(&best, 0.5);
         let gt_px = gt.data.iter().filter(|&&d| d > 0.0).count();
         scores.coverage.push(best_depth.data.iter().zip(&gt.data).filter(|(d, g)| **d > 0.0 && **g > 0.0).count() as f64 / gt_px.max(1) as f64);
-        let mut preds: Vec<Option<ScalarMap>> = vec![Some(best_depth), Some(classical.fuse(image, &slots)?.depth)];
+        let mut preds: Vec<Option<ScalarMap>> = vec![Some(best_depth), Some(fused(&classical, &refined)?.depth)];
         let mut refined_confidence = None;
         match network {
             Some(net) => {
-                let with_refine = net.fuse(image, &slots)?;
+                let with_refine = fused(net, &refined)?;
                 refined_confidence = Some(with_refine.confidence);
                 // Through the pipeline, which decides which extra sources give way to it.
                 let external = ExternalProposal { depth: simulated_external(&gt, &mut rng), confidence: None };
-                let with_external = run(true, Some(NOISE.rotation_deg), true, vec![external])?.unwrap_or_default();
-                let unrefined = run(false, None, true, Vec::new())?.unwrap_or_default();
-                let no_prior = run(true, None, true, Vec::new())?.unwrap_or_default();
-                let own_scales = run(true, Some(NOISE.rotation_deg), false, Vec::new())?.unwrap_or_default();
-                preds.push(Some(net.fuse(image, &unrefined)?.depth));
+                let runs = [
+                    run(false, None, true, Vec::new())?,
+                    run(true, None, true, Vec::new())?,
+                    run(true, Some(NOISE.rotation_deg), false, Vec::new())?,
+                    run(true, Some(NOISE.rotation_deg), true, vec![external])?,
+                ];
+                let [Some(unrefined), Some(no_prior), Some(own_scales), Some(with_external)] = runs else { continue };
+                preds.push(Some(fused(net, &unrefined)?.depth));
                 preds.push(Some(with_refine.depth));
-                preds.push(Some(net.fuse(image, &no_prior)?.depth));
-                preds.push(Some(net.fuse(image, &own_scales)?.depth));
-                preds.push(Some(net.fuse(image, &with_external)?.depth));
+                preds.push(Some(fused(net, &no_prior)?.depth));
+                preds.push(Some(fused(net, &own_scales)?.depth));
+                preds.push(Some(fused(net, &with_external)?.depth));
                 preds.push(Some(net.fuse(image, &[])?.depth));
             }
             None => preds.extend([None, None, None, None, None, None]),
@@ -259,20 +278,28 @@ pub fn run(data_root: &Path, network: Option<&OnnxFusion>, settings: &Settings) 
     }
     let icl = data_root.join("icl_nuim_augmented/livingroom1_clean_micro");
     let icl_poses = icl.join("trajectory_open3d_estimated.log");
-    // (name, sequence, index of its first target)
+    // (name, sequence, indices of its targets)
     let sets = match settings.split {
         Split::Heldout => [
-            ("7-Scenes redkitchen 200-299".to_string(), seven_scenes::load(&kitchen, 200..300)?, 0),
-            ("ICL-NUIM livingroom1 150-210".to_string(), icl_nuim::load(&icl, &icl_poses, 150..211)?, 0),
+            ("7-Scenes redkitchen 200-299".to_string(), seven_scenes::load(&kitchen, 200..300)?, 0..100),
+            ("ICL-NUIM livingroom1 150-210".to_string(), icl_nuim::load(&icl, &icl_poses, 150..211)?, 0..61),
         ],
         Split::Validation => [
-            ("7-Scenes redkitchen 180-199 (validation)".to_string(), seven_scenes::load(&kitchen, 140..200)?, 40),
-            ("ICL-NUIM livingroom1 130-149 (validation)".to_string(), icl_nuim::load(&icl, &icl_poses, 90..150)?, 40),
+            ("7-Scenes redkitchen 180-199 (validation)".to_string(), seven_scenes::load(&kitchen, 140..200)?, 40..60),
+            ("ICL-NUIM livingroom1 130-149 (validation)".to_string(), icl_nuim::load(&icl, &icl_poses, 90..150)?, 40..60),
+        ],
+        Split::Inside => [
+            ("7-Scenes redkitchen 110-129 (inside the training range)".to_string(), seven_scenes::load(&kitchen, 85..155)?, 25..45),
+            ("ICL-NUIM livingroom1 95-114 (inside the training range)".to_string(), icl_nuim::load(&icl, &icl_poses, 70..140)?, 25..45),
         ],
     };
     let step = settings.step;
     // What differs from the defaults, for the headings.
     let mut changed = if settings.sources_per_side == 1 { String::new() } else { format!("; {} sources per side", settings.sources_per_side) };
+    if settings.scale_from != ScaleFrom::Fusion {
+        let what = if settings.scale_from == ScaleFrom::Poses { "poses" } else { "combined" };
+        let _ = write!(changed, "; scale_from {what}, up to {} further frames measuring the poses' scale", settings.scale_sources);
+    }
     if settings.pose_smoothing != DEFAULT_POSE_SMOOTHING {
         let _ = write!(changed, "; camera poses smoothed over {} frames each way", settings.pose_smoothing);
     }
@@ -282,8 +309,8 @@ pub fn run(data_root: &Path, network: Option<&OnnxFusion>, settings: &Settings) 
     if network.is_none() {
         let _ = writeln!(out, "(no fusion model loaded: network rows left out)\n");
     }
-    for (name, sequence, first) in &sets {
-        let s = evaluate(sequence, *first, settings, &flow, network, 11)?;
+    for (name, sequence, targets) in &sets {
+        let s = evaluate(sequence, targets.clone(), settings, &flow, network, 11)?;
         let _ = writeln!(out, "## {name} (every {step}th frame a target; source poses perturbed by 1 deg / 5 cm; refinement with a 1 deg rotation prior unless said{changed})\n");
         let _ = writeln!(out, "| row | images | abs_rel | sq_rel | rmse | rmse_log | a1 | abs_rel (med.) | rmse (med.) | a1 (med.) | dense |");
         let _ = writeln!(out, "|---|---|---|---|---|---|---|---|---|---|---|");

@@ -13,7 +13,7 @@ use crate::api::config::{FlowArgs, FlowBackend, FusionArgs, parse_enum};
 use crate::error::{Error, Result};
 use crate::flow::FlowProvider;
 use crate::fusion::{FusionMode, Fusions};
-use crate::pipeline::{DEFAULT_POSE_SMOOTHING, Options, ScaleFrom};
+use crate::pipeline::{DEFAULT_POSE_SMOOTHING, DEFAULT_SCALE_SOURCES, Options, ScaleFrom};
 use crate::refine::RefineOptions;
 
 /// `flowdepth eval [merge]`: everything the CLI's `Eval` variant holds.
@@ -108,10 +108,15 @@ pub struct EvalArgs {
     /// given; README "Smoothed camera poses"), over the target's --context.
     #[arg(long, env = "FLOWDEPTH_EVAL_POSE_SMOOTHING", default_value_t = DEFAULT_POSE_SMOOTHING)]
     pub pose_smoothing: usize,
-    /// Where the fused depth's metric scale comes from: `fusion` (its own) or `poses` (the
-    /// flow proposals', i.e. the poses' translations; README "Metric scale from the poses").
+    /// Where the fused depth's metric scale comes from: `fusion` (its own), `poses` (the
+    /// poses' translations, fitted with --scale-sources further frames) or `combined`
+    /// (README "Metric scale from the poses").
     #[arg(long, env = "FLOWDEPTH_EVAL_SCALE_FROM", default_value = "fusion", value_parser = parse_enum::<ScaleFrom>)]
     pub scale_from: ScaleFrom,
+    /// Further frames of the target's --context that measure the poses' scale under
+    /// --scale-from poses or combined.
+    #[arg(long, env = "FLOWDEPTH_EVAL_SCALE_SOURCES", default_value_t = DEFAULT_SCALE_SOURCES)]
+    pub scale_sources: usize,
     /// Ground truth at or beyond this is not evaluated, metres (default: KITTI 80, indoor 10).
     #[arg(long, env = "FLOWDEPTH_EVAL_MAX_DEPTH")]
     pub max_depth: Option<f64>,
@@ -167,6 +172,7 @@ impl EvalArgs {
             refine_options,
             fusion,
             scale_from: self.scale_from,
+            scale_sources: self.scale_sources,
             ..Options::default()
         };
         options.validate()?;
