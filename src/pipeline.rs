@@ -419,7 +419,10 @@ pub fn fuse_slots(fusion: &dyn Fusion, image: &RgbImage, slots: &[Proposal], flo
     let scale_factor = match scale_from {
         ScaleFrom::Fusion => None,
         ScaleFrom::Poses => to_poses(),
-        ScaleFrom::Combined => Some(poses_weight(poses_scale.and_then(|p| p.ln_std))).filter(|&w| w > 0.0).and_then(|w| to_poses().map(|f| f.powf(w))),
+        ScaleFrom::Combined => match poses_weight(poses_scale.and_then(|p| p.ln_std)) {
+            w if w > 0.0 => to_poses().map(|f| f.powf(w)),
+            _ => None,
+        },
     };
     if let Some(factor) = scale_factor {
         let factor = factor as f32;

@@ -171,12 +171,23 @@ fn a_target_s_proposals_are_brought_to_one_scale() {
     assert!(r.sources.iter().all(|s| s.t_ts == s.t_ts_initial));
 }
 
+/// The benches' pose noise: every frame but the target moved by exactly 1 deg / 5 cm.
+const BENCH_NOISE: PoseNoise = PoseNoise { rotation_deg: 1.0, translation_m: 0.05 };
+/// The target of [`video`]: its middle frame.
+const VIDEO_TARGET: usize = 12;
+
+/// A 25-frame synthetic room video at 160 x 120, its depths, and the generator to draw
+/// pose noise from.
+fn video(seed: u64) -> (ChaCha8Rng, Vec<Frame>, Vec<ScalarMap>) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let (frames, depths) = flowdepth::eval::fusion_data::synthetic_sequence(&mut rng, ScenePreset::Indoor, 160, 120, 25);
+    (rng, frames, depths)
+}
+
 #[test]
 fn smoothed_poses_undo_most_of_independent_pose_noise() {
-    let mut rng = ChaCha8Rng::seed_from_u64(7);
-    let (frames, _) = flowdepth::eval::fusion_data::synthetic_sequence(&mut rng, ScenePreset::Indoor, 160, 120, 25);
-    let noise = PoseNoise { rotation_deg: 1.0, translation_m: 0.05 };
-    let target = 12;
+    let (mut rng, frames, _) = video(7);
+    let (noise, target) = (BENCH_NOISE, VIDEO_TARGET);
     let exact_baseline = |i: usize| (frames[i].c2w.translation.vector - frames[target].c2w.translation.vector).norm();
     // Over 20 draws of the benches' noise (every frame but the target moved by exactly
     // 1 deg / 5 cm): the chosen sources' baselines against the exact ones, and the poses'
@@ -216,10 +227,8 @@ fn smoothed_poses_undo_most_of_independent_pose_noise() {
 /// than the target's two sources alone; more than `MAX_SCALE_SOURCES` is a clear error.
 #[test]
 fn further_frames_fit_the_poses_scale() {
-    let mut rng = ChaCha8Rng::seed_from_u64(3);
-    let (frames, depths) = flowdepth::eval::fusion_data::synthetic_sequence(&mut rng, ScenePreset::Indoor, 160, 120, 25);
-    let noise = PoseNoise { rotation_deg: 1.0, translation_m: 0.05 };
-    let target = 12;
+    let (mut rng, frames, depths) = video(3);
+    let (noise, target) = (BENCH_NOISE, VIDEO_TARGET);
     let mut errors = [0.0; 2];
     for _ in 0..6 {
         let noisy = perturb_frames(&frames, target, &noise, true, &mut rng);
