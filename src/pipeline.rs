@@ -134,6 +134,18 @@ impl Options {
         select_sources(centres, target, self.threshold_m(), self.sources_per_side)
     }
 
+    /// The further frames whose proposals fit the poses' scale of `target` (with its
+    /// `sources`): up to `scale_sources` of them where `scale_from` is poses or combined and
+    /// the refinement aligns the proposals' scales, else none.
+    pub fn scale_frames(&self, centres: &[Vector3<f64>], target: usize, sources: &Sources) -> Vec<usize> {
+        if self.fits_poses_scale() { scale_sources(centres, target, self.threshold_m(), sources, self.scale_sources) } else { Vec::new() }
+    }
+
+    /// Whether the poses' scale is fitted ([`crate::scale::fit_poses_scale`]).
+    fn fits_poses_scale(&self) -> bool {
+        self.refine && self.refine_options.align_scales && self.scale_from != ScaleFrom::Fusion
+    }
+
     pub fn validate(&self) -> Result<()> {
         if let Some(t) = self.min_baseline_m && !(t.is_finite() && t >= 0.0) {
             return Err(Error::invalid("options.min_baseline_m", format!("must be a finite number >= 0, got {t}")));
@@ -239,6 +251,9 @@ pub struct TargetResult {
     /// combined); `None` when the fusion's own scale stands (the default, too few confident
     /// flow pixels to measure it, or combined without the poses' spread).
     pub scale_factor: Option<f64>,
+    /// The further frames whose proposals entered that fit ([`Options::scale_frames`], less
+    /// any whose flow or refinement failed).
+    pub scale_sources: Vec<usize>,
     pub timings: Timings,
 }
 
@@ -355,8 +370,8 @@ fn estimate_target(
     let mut timings = Timings::default();
     let centres: Vec<_> = poses.iter().map(centre).collect();
     let aligning = options.refine && options.refine_options.align_scales;
-    let fitting = aligning && options.scale_from != ScaleFrom::Fusion;
-    let scale_frames = if fitting { scale_sources(&centres, target, options.threshold_m(), &sources, options.scale_sources) } else { Vec::new() };
+    let fitting = options.fits_poses_scale();
+    let scale_frames = options.scale_frames(&centres, target, &sources);
     let mut flow_slots = Vec::new();
     let mut results = Vec::new();
     for (source, direction) in sources.back.iter().map(|&s| (s, Direction::Back)).chain(sources.fwd.iter().map(|&s| (s, Direction::Fwd))) {
@@ -374,11 +389,11 @@ fn estimate_target(
         flow_slots.push(proposal);
     }
     // A further frame whose flow or refinement fails only leaves the fit.
-    let scale_only: Vec<(Proposal, Baseline)> = scale_frames
+    let (scale_used, scale_only): (Vec<usize>, Vec<(Proposal, Baseline)>) = scale_frames
         .iter()
-        .filter_map(|&s| two_view(frames, poses, target, s, options, sigma, flows, &mut timings).ok())
-        .map(|(proposal, t_ts_initial, refinement)| (proposal, Baseline::new(&t_ts_initial, &refinement.map_or(t_ts_initial, |r| r.t_ts))))
-        .collect();
+        .filter_map(|&s| two_view(frames, poses, target, s, options, sigma, flows, &mut timings).ok().map(|v| (s, v)))
+        .map(|(s, (proposal, t_ts_initial, refinement))| (s, (proposal, Baseline::new(&t_ts_initial, &refinement.map_or(t_ts_initial, |r| r.t_ts)))))
+        .unzip();
     // Flow proposals by increasing baseline, then the external ones.
     let mut by_baseline: Vec<(usize, Proposal)> = flow_slots.into_iter().enumerate().collect();
     by_baseline.sort_by(|a, b| results[a.0].baseline_m.total_cmp(&results[b.0].baseline_m));
@@ -406,7 +421,7 @@ fn estimate_target(
     let (Proposal { depth, confidence }, scale_factor) = fuse_slots(fusion, &tf.image, &slots, flow_count, options.scale_from, poses_scale)?;
     timings.fusion_ms = ms_since(clock);
     timings.total_ms = ms_since(started);
-    Ok(TargetResult { index: target, depth, confidence, fusion: fusion.mode(), slots, sources: results, sigma, poses_scale, scale_factor, timings })
+    Ok(TargetResult { index: target, depth, confidence, fusion: fusion.mode(), slots, sources: results, sigma, poses_scale, scale_factor, scale_sources: scale_used, timings })
 }
 
 /// Fuses a target's `slots` (the first `flow_count` of them flow proposals) and gives the

@@ -333,6 +333,31 @@ fn no_align_scales_reaches_the_pipeline_options() {
     assert_eq!(m["frames"]["ok"], 1);
 }
 
+/// With `--scale-from poses` the window holds the further frames that fit the poses'
+/// scale too: with 3 of them the same sources give another scale than with none.
+#[test]
+fn scale_sources_reach_the_window() {
+    let root = icl_root();
+    let run = |k: &str| {
+        let out = scratch(&format!("icl_scale_sources_{k}"));
+        let args = ["eval", "--format", "icl_nuim", "--frames", "20..21", "--context", "19", "--flow-preset", "fast", "--fusion", "classical", "--pose-noise", "0.5,0.01"];
+        run_ok(&args, &["--scale-from", "poses", "--scale-sources", k, "--root", root.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+        json(&out.join("per_frame.json"))[0].clone()
+    };
+    let (none, three) = (run("0"), run("3"));
+    assert_eq!(none["status"], "ok");
+    assert_eq!(none["sources"], three["sources"], "the further frames changed the sources");
+    assert_eq!(none["scale_sources"].as_array().unwrap().len(), 0);
+    let further: Vec<&str> = three["scale_sources"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
+    assert_eq!(further.len(), 3, "{three}");
+    for name in &further {
+        let n: usize = name.parse().unwrap();
+        assert!(n <= 39 && n != 20 && !three["sources"].as_array().unwrap().iter().any(|s| s == name), "{name}");
+    }
+    let (f0, f3) = (none["scale_factor"].as_f64().unwrap(), three["scale_factor"].as_f64().unwrap());
+    assert!((f0 / f3).ln().abs() > 1e-4, "the further frames did not move the scale: {f0} vs {f3}");
+}
+
 #[test]
 fn bad_input_is_a_clear_error() {
     let out = scratch("bad");

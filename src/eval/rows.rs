@@ -173,6 +173,13 @@ pub struct FrameRow {
     /// Source frames used (names) and their baselines, metres.
     pub sources: Vec<String>,
     pub baselines_m: Vec<f64>,
+    /// The further frames that fitted the poses' scale (`--scale-from poses` or
+    /// `combined`), and the factor that gave the fused depth its scale (none where the
+    /// fusion's stands).
+    #[serde(default)]
+    pub scale_sources: Vec<String>,
+    #[serde(default)]
+    pub scale_factor: Option<f64>,
     /// Ground-truth pixels that count (inside the crop and depth range).
     pub gt_pixels: usize,
     /// Of those, pixels with a predicted depth (the metrics' n).
@@ -386,7 +393,7 @@ fn csv_field(s: &str) -> String {
 /// are written in full precision.
 pub fn write_rows_csv(rows: &[FrameRow]) -> String {
     let metric_keys = ["abs_rel", "sq_rel", "rmse", "rmse_log", "irmse", "silog", "a1", "a2", "a3", "n"];
-    let mut header: Vec<String> = ["order", "id", "sequence", "frame", "status", "sources", "baselines_m", "gt_pixels", "pred_pixels", "coverage"]
+    let mut header: Vec<String> = ["order", "id", "sequence", "frame", "status", "sources", "baselines_m", "scale_sources", "scale_factor", "gt_pixels", "pred_pixels", "coverage"]
         .iter()
         .map(|s| s.to_string())
         .collect();
@@ -406,6 +413,8 @@ pub fn write_rows_csv(rows: &[FrameRow]) -> String {
             r.status.as_str().into(),
             csv_field(&r.sources.join(" ")),
             csv_field(&r.baselines_m.iter().map(|b| b.to_string()).collect::<Vec<_>>().join(" ")),
+            csv_field(&r.scale_sources.join(" ")),
+            r.scale_factor.map(|f| f.to_string()).unwrap_or_default(),
             r.gt_pixels.to_string(),
             r.pred_pixels.to_string(),
             r.coverage.to_string(),

@@ -420,6 +420,8 @@ impl Runner<'_> {
             image: std::path::absolute(&frame.image).unwrap_or_else(|_| frame.image.clone()).to_string_lossy().into_owned(),
             sources: Vec::new(),
             baselines_m: Vec::new(),
+            scale_sources: Vec::new(),
+            scale_factor: None,
             gt_pixels: 0,
             pred_pixels: 0,
             coverage: 0.0,
@@ -458,7 +460,10 @@ impl Runner<'_> {
             return Ok(());
         }
         let clock = Instant::now();
-        let members: Vec<usize> = sources.back.iter().rev().copied().chain([i - lo]).chain(sources.fwd.iter().copied()).collect();
+        // The target, its sources and the further frames that fit the poses' scale, in
+        // order: the pipeline chooses the same sources and further frames among them.
+        let mut members: Vec<usize> = sources.frames().chain([i - lo]).chain(config.options.scale_frames(&centres, i - lo, &sources)).collect();
+        members.sort_unstable();
         let window: Vec<Frame> = members
             .iter()
             .map(|&k| {
@@ -466,7 +471,7 @@ impl Runner<'_> {
                 Ok(Frame { name: f.name.clone(), image: self.cache.get(self.dataset, target.sequence, lo + k)?, intrinsics: f.intrinsics, c2w: poses[k] })
             })
             .collect::<Result<_>>()?;
-        let target_in_window = sources.back.len();
+        let target_in_window = members.partition_point(|&k| k < i - lo);
         let (w, h) = (window[target_in_window].image.width, window[target_in_window].image.height);
         let gt = seq.frames[i].ground_truth(w, h)?;
         row.timing_ms.load = ms_since(clock);
@@ -480,6 +485,8 @@ impl Runner<'_> {
         (row.timing_ms.flow, row.timing_ms.refine, row.timing_ms.proposal, row.timing_ms.fusion) = (t.flow_ms, t.refine_ms, t.proposal_ms, t.fusion_ms);
         row.sources = result.sources.iter().map(|s| window[s.index].name.clone()).collect();
         row.baselines_m = result.sources.iter().map(|s| s.baseline_m).collect();
+        row.scale_sources = result.scale_sources.iter().map(|&s| window[s].name.clone()).collect();
+        row.scale_factor = result.scale_factor;
         let clock = Instant::now();
         let settings = settings_for(config, seq.max_depth_m);
         match &gt {
