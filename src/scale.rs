@@ -133,11 +133,21 @@ pub fn fit_poses_scale(proposals: &[Proposal], baselines: &[Baseline], scale_onl
 /// frames of `bench fusion --split validation` (7-Scenes 0.077, ICL-NUIM 0.020).
 pub const NETWORK_LN_STD: f64 = 0.06;
 
+/// The part of the poses' log scale error that the fit's residuals cannot show: a shift
+/// common to every proposal of a target, which their ratios cancel. The refinement's turn of
+/// the camera trades against its translation's direction (the two-view bas-relief ambiguity)
+/// and, with |t| kept, moves every depth the same way, and recorded poses can disagree with
+/// the images (7-Scenes). The rms over ICL-NUIM livingroom1 95-114 (0.026) and 7-Scenes
+/// redkitchen 110-129 (0.079) of the fit's ln error with the datasets' poses, the 1 deg
+/// rotation prior and 8 further frames (docs/fusion-experiments.md, stop 31).
+pub const POSES_COMMON_LN_STD: f64 = 0.059;
+
 /// The weight of the poses' scale in [`crate::pipeline::ScaleFrom::Combined`]: the inverse
-/// variance share of the poses' log scale (standard deviation `ln_std`) against the
-/// fusion's [`NETWORK_LN_STD`]; 0 where the poses' spread is unknown.
+/// variance share of the poses' log scale (the fit's spread `ln_std` and
+/// [`POSES_COMMON_LN_STD`]) against the fusion's [`NETWORK_LN_STD`]; 0 where the fit's
+/// spread is unknown.
 pub fn poses_weight(ln_std: Option<f64>) -> f64 {
-    ln_std.map_or(0.0, |s| NETWORK_LN_STD.powi(2) / (NETWORK_LN_STD.powi(2) + s * s))
+    ln_std.map_or(0.0, |s| NETWORK_LN_STD.powi(2) / (NETWORK_LN_STD.powi(2) + s * s + POSES_COMMON_LN_STD.powi(2)))
 }
 
 /// The factor that gives a fused `depth` the scale of the target's flow `proposals`, that
