@@ -40,8 +40,11 @@ pub struct TargetSummary {
     /// Fraction of pixels with depth after fusion.
     pub coverage: f64,
     /// The factor the fused depth was multiplied by to take the poses' scale
-    /// (`options.scale_from: poses`); null when the fusion's own scale stands.
+    /// (`options.scale_from`: poses or combined); null when the fusion's own scale stands.
     pub scale_factor: Option<f64>,
+    /// The further frames whose proposals fitted the poses' scale (`scale_from` poses or
+    /// combined with `scale_sources` > 0; none otherwise).
+    pub scale_sources: Vec<String>,
     pub files: TargetFiles,
     pub sources: Vec<SourceSummary>,
     pub timings: Timings,
@@ -116,6 +119,7 @@ pub fn target_summary(r: &TargetResult, name_of: impl Fn(usize) -> String, outpu
         fusion: r.fusion,
         coverage: covered as f64 / r.depth.len().max(1) as f64,
         scale_factor: r.scale_factor,
+        scale_sources: r.scale_sources.iter().map(|&i| name_of(i)).collect(),
         sources: r
             .sources
             .iter()

@@ -1,6 +1,6 @@
 //! The same window through `flowdepth estimate`, REST (JSON and multipart, base64 float32
 //! and bare NPY / PNG16 files) and gRPC gives bit-identical depth and confidence, and the
-//! same sources and refined poses.
+//! same sources, refined poses and poses' scale (`scale_from: poses`, with further frames).
 
 mod api_support;
 
@@ -25,7 +25,7 @@ async fn cli_rest_and_grpc_give_bit_identical_depth() {
             "c2w": flowdepth::camera::pose_to_rows(&f.c2w),
         }));
     }
-    let manifest = json!({"frames": manifest_frames, "options": {"scene": "indoor"}});
+    let manifest = json!({"frames": manifest_frames, "options": {"scene": "indoor", "scale_from": "poses"}});
     std::fs::write(dir.path().join("window.json"), serde_json::to_vec(&manifest).unwrap()).unwrap();
     let out = dir.path().join("out");
     let status = std::process::Command::new(env!("CARGO_BIN_EXE_flowdepth"))
@@ -40,6 +40,14 @@ async fn cli_rest_and_grpc_give_bit_identical_depth() {
     let cli: Value = serde_json::from_slice(&std::fs::read(out.join("results.json")).unwrap()).unwrap();
     let cli_targets = cli["targets"].as_array().unwrap();
     assert!(cli_targets.len() >= 2, "{cli}");
+    assert!(cli_targets.iter().any(|t| !t["scale_sources"].as_array().unwrap().is_empty() && t["scale_factor"].is_f64()), "no target fitted the poses' scale: {cli}");
+    let request_json = |frames: &[flowdepth::pipeline::Frame]| {
+        let mut body = request_json(frames);
+        body["options"]["scale_from"] = json!("poses");
+        body
+    };
+    let mut grpc_request = request_pb(&frames);
+    grpc_request.options.as_mut().unwrap().scale_from = pb::ScaleFrom::Poses as i32;
 
     let server = start().await;
     // REST, JSON with base64 float32.
@@ -49,7 +57,7 @@ async fn cli_rest_and_grpc_give_bit_identical_depth() {
     let maps = rest["maps"].as_array().unwrap();
     // gRPC.
     let mut grpc = server.grpc().await;
-    let reply = grpc.estimate(server.request(request_pb(&frames))).await.unwrap().into_inner();
+    let reply = grpc.estimate(server.request(grpc_request)).await.unwrap().into_inner();
     assert_eq!(maps.len(), cli_targets.len());
     assert_eq!(reply.results.len(), cli_targets.len());
 
@@ -81,6 +89,9 @@ async fn cli_rest_and_grpc_give_bit_identical_depth() {
                 assert_eq!(strip_timings(&rest_t[field]), cli_sources, "summary field {field} of {name}");
             }
         }
+        assert_eq!(g.scale_factor, t["scale_factor"].as_f64(), "gRPC scale factor of {name}");
+        let further: Vec<&str> = t["scale_sources"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
+        assert_eq!(g.scale_sources, further, "gRPC further frames of {name}");
         for (s, cs) in g.sources.iter().zip(t["sources"].as_array().unwrap()) {
             let used: Vec<f64> = cs["t_ts_used"].as_array().unwrap().iter().flat_map(|r| r.as_array().unwrap().iter().map(|v| v.as_f64().unwrap())).collect();
             assert_eq!(s.t_ts_used, used, "gRPC refined pose of {name}");

@@ -236,6 +236,9 @@ fn further_frames_fit_the_poses_scale() {
             let opts = Options { scale_from: ScaleFrom::Poses, scale_sources, ..options(FusionMode::Classical) };
             let request = Request { frames: &noisy, targets: Some(&[target]), options: &opts, external: &BTreeMap::new() };
             let r = estimate(&request, &BuiltinFlow::new(Preset::Fast), &Fusions::new(None)).unwrap().remove(0);
+            let sources: Vec<usize> = r.sources.iter().map(|s| s.index).collect();
+            assert_eq!(r.scale_sources.is_empty(), scale_sources == 0, "further frames {:?}", r.scale_sources);
+            assert!(r.scale_sources.iter().all(|s| *s != target && !sources.contains(s)), "{:?} against sources {sources:?}", r.scale_sources);
             let dense = Proposal { depth: r.depth.clone(), confidence: Grid::filled(r.depth.width, r.depth.height, 1.0) };
             errors[k] += median_log_error(std::slice::from_ref(&dense), &depths[target]).abs();
         }

@@ -248,6 +248,7 @@ pub fn target_result(r: &TargetResult, e: EncodedTarget, names: &[&str]) -> pb::
         sigma: t.sigma,
         coverage: t.coverage,
         scale_factor: t.scale_factor,
+        scale_sources: t.scale_sources,
         timings: Some(pb::StageTimings {
             flow_ms: t.timings.flow_ms,
             refine_ms: t.timings.refine_ms,
