@@ -137,9 +137,9 @@ pub const NETWORK_LN_STD: f64 = 0.06;
 /// common to every proposal of a target, which their ratios cancel. The refinement's turn of
 /// the camera trades against its translation's direction (the two-view bas-relief ambiguity)
 /// and, with |t| kept, moves every depth the same way, and recorded poses can disagree with
-/// the images (7-Scenes). The rms over ICL-NUIM livingroom1 95-114 (0.026) and 7-Scenes
-/// redkitchen 110-129 (0.079) of the fit's ln error with the datasets' poses, the 1 deg
-/// rotation prior and 8 further frames (docs/fusion-experiments.md, stop 31).
+/// the images (7-Scenes). The root mean square of the fit's rms ln error on ICL-NUIM
+/// livingroom1 95-114 (0.026) and on 7-Scenes redkitchen 110-129 (0.079), with the datasets'
+/// poses, the 1 deg rotation prior and 8 further frames (docs/fusion-experiments.md, stop 31).
 pub const POSES_COMMON_LN_STD: f64 = 0.059;
 
 /// The weight of the poses' scale in [`crate::pipeline::ScaleFrom::Combined`]: the inverse
