@@ -275,13 +275,13 @@ pub fn validate_window(frames: &[Frame]) -> Result<()> {
 }
 
 /// The sources of each target (default targets: every frame that has a source) among the
-/// window's `poses` ([`Options::poses`]), or an error naming a target without one.
-fn plan(frames: &[Frame], poses: &[Pose], targets: Option<&[usize]>, options: &Options) -> Result<Vec<(usize, Sources)>> {
-    let centres: Vec<_> = poses.iter().map(centre).collect();
+/// camera `centres` of the window's poses ([`Options::poses`]), or an error naming a target
+/// without one.
+fn plan(frames: &[Frame], centres: &[Vector3<f64>], targets: Option<&[usize]>, options: &Options) -> Result<Vec<(usize, Sources)>> {
     let threshold = options.threshold_m();
     let Some(targets) = targets else {
         let all: Vec<_> = (0..frames.len())
-            .map(|t| (t, options.sources(&centres, t)))
+            .map(|t| (t, options.sources(centres, t)))
             .filter(|(_, s)| !s.is_empty())
             .collect();
         if all.is_empty() {
@@ -305,7 +305,7 @@ fn plan(frames: &[Frame], poses: &[Pose], targets: Option<&[usize]>, options: &O
             if targets[..i].contains(&t) {
                 return Err(Error::invalid(format!("targets[{i}]"), format!("frame '{}' is listed twice", frames[t].name)));
             }
-            let sources = options.sources(&centres, t);
+            let sources = options.sources(centres, t);
             if sources.is_empty() {
                 let farthest = centres.iter().map(|c| (c - centres[t]).norm()).fold(0.0f64, f64::max);
                 return Err(Error::invalid(
@@ -326,7 +326,8 @@ pub fn estimate(request: &Request, flows: &dyn FlowProvider, fusions: &Fusions) 
     validate_window(request.frames)?;
     request.options.validate()?;
     let poses = request.options.poses(request.frames);
-    let mut plan = plan(request.frames, &poses, request.targets, request.options)?;
+    let centres: Vec<_> = poses.iter().map(centre).collect();
+    let mut plan = plan(request.frames, &centres, request.targets, request.options)?;
     for (&target, proposals) in request.external {
         check_external(request.frames, target, proposals)?;
     }
@@ -347,7 +348,7 @@ pub fn estimate(request: &Request, flows: &dyn FlowProvider, fusions: &Fusions) 
     plan.into_iter()
         .map(|(target, sources)| {
             let external = request.external.get(&target).map_or(&[][..], Vec::as_slice);
-            estimate_target(request.frames, &poses, target, sources, external, request.options, flows, fusion)
+            estimate_target(request.frames, &poses, &centres, target, sources, external, request.options, flows, fusion)
         })
         .collect()
 }
@@ -356,6 +357,7 @@ pub fn estimate(request: &Request, flows: &dyn FlowProvider, fusions: &Fusions) 
 fn estimate_target(
     frames: &[Frame],
     poses: &[Pose],
+    centres: &[Vector3<f64>],
     target: usize,
     sources: Sources,
     external: &[ExternalProposal],
@@ -368,21 +370,20 @@ fn estimate_target(
     let (w, h) = (tf.image.width, tf.image.height);
     let sigma = options.sigma.unwrap_or_else(|| default_sigma(w));
     let mut timings = Timings::default();
-    let centres: Vec<_> = poses.iter().map(centre).collect();
     let aligning = options.refine && options.refine_options.align_scales;
     let fitting = options.fits_poses_scale();
-    let scale_frames = options.scale_frames(&centres, target, &sources);
+    let scale_frames = options.scale_frames(centres, target, &sources);
     let mut flow_slots = Vec::new();
     let mut results = Vec::new();
     for (source, direction) in sources.back.iter().map(|&s| (s, Direction::Back)).chain(sources.fwd.iter().map(|&s| (s, Direction::Fwd))) {
-        let (proposal, t_ts_initial, refinement) = two_view(frames, poses, target, source, options, sigma, flows, &mut timings)?;
+        let (proposal, t_ts_initial, t_ts, refinement) = two_view(frames, poses, target, source, options, sigma, flows, &mut timings)?;
         let valid = proposal.depth.data.iter().filter(|&&d| d > 0.0).count();
         results.push(SourceResult {
             index: source,
             direction,
             baseline_m: (centres[source] - centres[target]).norm(),
             t_ts_initial,
-            t_ts: refinement.map_or(t_ts_initial, |r| r.t_ts),
+            t_ts,
             refinement,
             valid_fraction: valid as f64 / (w * h).max(1) as f64,
         });
@@ -392,7 +393,7 @@ fn estimate_target(
     let (scale_used, scale_only): (Vec<usize>, Vec<(Proposal, Baseline)>) = scale_frames
         .iter()
         .filter_map(|&s| two_view(frames, poses, target, s, options, sigma, flows, &mut timings).ok().map(|v| (s, v)))
-        .map(|(s, (proposal, t_ts_initial, refinement))| (s, (proposal, Baseline::new(&t_ts_initial, &refinement.map_or(t_ts_initial, |r| r.t_ts)))))
+        .map(|(s, (proposal, t_ts_initial, t_ts, _))| (s, (proposal, Baseline::new(&t_ts_initial, &t_ts))))
         .unzip();
     // Flow proposals by increasing baseline, then the external ones.
     let mut by_baseline: Vec<(usize, Proposal)> = flow_slots.into_iter().enumerate().collect();
@@ -447,7 +448,8 @@ pub fn fuse_slots(fusion: &dyn Fusion, image: &RgbImage, slots: &[Proposal], flo
 }
 
 /// The flow-to-depth proposal of `target` from `source` (flow, refinement when on, paper
-/// eq. 2-3), with the initial relative pose and the refinement; adds its stage times.
+/// eq. 2-3), with the initial relative pose, the pose it was computed with and the
+/// refinement; adds its stage times.
 #[allow(clippy::too_many_arguments)]
 fn two_view(
     frames: &[Frame],
@@ -458,7 +460,7 @@ fn two_view(
     sigma: f64,
     flows: &dyn FlowProvider,
     timings: &mut Timings,
-) -> Result<(Proposal, Pose, Option<Refinement>)> {
+) -> Result<(Proposal, Pose, Pose, Option<Refinement>)> {
     let (tf, sf) = (&frames[target], &frames[source]);
     let t_ts_initial = relative_pose(&poses[target], &poses[source]);
     let prior = PosePrior { k_target: tf.intrinsics, k_source: sf.intrinsics, t_ts: t_ts_initial };
@@ -477,7 +479,7 @@ fn two_view(
     let clock = Instant::now();
     let proposal = flow_to_depth(&flow, &TwoView { k_target: &tf.intrinsics, k_source: &sf.intrinsics, t_ts: &t_ts }, sigma);
     timings.proposal_ms += ms_since(clock);
-    Ok((proposal, t_ts_initial, refinement))
+    Ok((proposal, t_ts_initial, t_ts, refinement))
 }
 
 /// External proposals must have the target's size, depths finite and >= 0, confidences

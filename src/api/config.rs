@@ -120,3 +120,8 @@ impl FlowArgs {
 pub fn parse_enum<T: serde::de::DeserializeOwned>(s: &str) -> Result<T, String> {
     serde_json::from_value(serde_json::Value::String(s.into())).map_err(|e| e.to_string())
 }
+
+/// The serde name of a core enum value, as [`parse_enum`] reads it.
+pub fn enum_name<T: serde::Serialize>(value: &T) -> String {
+    serde_json::to_value(value).ok().and_then(|v| v.as_str().map(str::to_owned)).unwrap_or_default()
+}

@@ -11,7 +11,7 @@ use tokio::sync::watch;
 use tonic_health::ServingStatus;
 use tonic_health::server::HealthReporter;
 
-use super::config::FlowBackend;
+use super::config::{FlowBackend, enum_name};
 use super::metrics::Metrics;
 use super::rest::InfoJson;
 use super::service::{Engine, Inference};
@@ -100,7 +100,7 @@ impl AppState {
             default_flow_backend: engine.default_backend.name().into(),
             default_flow_preset: engine.default_preset.name().into(),
             fusion_modes,
-            default_fusion: serde_json::to_value(engine.default_fusion()).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default(),
+            default_fusion: enum_name(&engine.default_fusion()),
             models: engine.models.clone(),
             limits: rest::LimitsJson {
                 max_request_bytes: limits.max_request_bytes as u64,

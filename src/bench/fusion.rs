@@ -38,6 +38,7 @@ use std::sync::Mutex;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+use crate::api::config::enum_name;
 use crate::error::Result;
 use crate::eval::datasets::{Sequence, icl_nuim, seven_scenes};
 use crate::eval::fusion_data::{PoseNoise, estimate_one, perturb_frames};
@@ -297,8 +298,7 @@ pub fn run(data_root: &Path, network: Option<&OnnxFusion>, settings: &Settings) 
     // What differs from the defaults, for the headings.
     let mut changed = if settings.sources_per_side == 1 { String::new() } else { format!("; {} sources per side", settings.sources_per_side) };
     if settings.scale_from != ScaleFrom::Fusion {
-        let what = if settings.scale_from == ScaleFrom::Poses { "poses" } else { "combined" };
-        let _ = write!(changed, "; scale_from {what}, up to {} further frames measuring the poses' scale", settings.scale_sources);
+        let _ = write!(changed, "; scale_from {}, up to {} further frames measuring the poses' scale", enum_name(&settings.scale_from), settings.scale_sources);
     }
     if settings.pose_smoothing != DEFAULT_POSE_SMOOTHING {
         let _ = write!(changed, "; camera poses smoothed over {} frames each way", settings.pose_smoothing);

@@ -25,6 +25,7 @@ use super::metrics::{Crop, EvalSettings, MIN_DEPTH, counted_gt, image_report};
 use super::progress::{Progress, ProgressMode};
 use super::report;
 use super::rows::{Bins, CONFIDENCE_BINS, DEPTH_BINS, FrameFiles, FrameRow, StageTimes, Status, file_stem};
+use crate::api::config::enum_name;
 use crate::camera::{Pose, centre};
 use crate::error::{Error, Result};
 use crate::flow::FlowProvider;
@@ -576,7 +577,7 @@ pub fn run(config: &EvalConfig, flows: &dyn FlowProvider, fusions: &Fusions) -> 
         max_depth: settings.max_depth,
         crop: crop_name(settings.crop).into(),
         flow: config.flow.clone(),
-        fusion: serde_json::to_value(fusion).ok().and_then(|v| v.as_str().map(str::to_owned)).unwrap_or_default(),
+        fusion: enum_name(&fusion),
         targets: targets.len(),
     };
     let range = config.shard.map_or(0..targets.len(), |s| s.range(targets.len()));
