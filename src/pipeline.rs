@@ -11,6 +11,7 @@ use std::collections::BTreeMap;
 use std::time::Instant;
 
 use nalgebra::Vector3;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::camera::{Intrinsics, Pose, centre, relative_pose};
@@ -189,7 +190,8 @@ pub struct SourceResult {
     pub valid_fraction: f64,
 }
 
-/// Wall-clock time per stage, milliseconds, summed over a target's sources.
+/// Wall-clock time per stage, milliseconds, summed over a target's sources (and further
+/// frames); they are computed at once, so the stages can add up to more than `total_ms`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
 pub struct Timings {
     pub flow_ms: f64,
@@ -373,10 +375,18 @@ fn estimate_target(
     let aligning = options.refine && options.refine_options.align_scales;
     let fitting = options.fits_poses_scale();
     let scale_frames = options.scale_frames(centres, target, &sources);
+    let pairs: Vec<(usize, Direction)> = sources.back.iter().map(|&s| (s, Direction::Back)).chain(sources.fwd.iter().map(|&s| (s, Direction::Fwd))).collect();
+    // Every two-view computation of the target at once: the sources' (the first error in
+    // source order fails the target) and the further frames' (one whose flow or refinement
+    // fails only leaves the fit).
+    let others: Vec<usize> = pairs.iter().map(|&(s, _)| s).chain(scale_frames.iter().copied()).collect();
+    let mut views: Vec<Result<SourceView>> = others.par_iter().map(|&s| two_view(frames, poses, target, s, options, sigma, flows)).collect();
+    let further = views.split_off(pairs.len());
+    let views: Vec<SourceView> = views.into_iter().collect::<Result<_>>()?;
     let mut flow_slots = Vec::new();
     let mut results = Vec::new();
-    for (source, direction) in sources.back.iter().map(|&s| (s, Direction::Back)).chain(sources.fwd.iter().map(|&s| (s, Direction::Fwd))) {
-        let (proposal, t_ts_initial, t_ts, refinement) = two_view(frames, poses, target, source, options, sigma, flows, &mut timings)?;
+    for (&(source, direction), SourceView { proposal, t_ts_initial, t_ts, refinement, timings: t }) in pairs.iter().zip(views) {
+        timings.add_two_view(&t);
         let valid = proposal.depth.data.iter().filter(|&&d| d > 0.0).count();
         results.push(SourceResult {
             index: source,
@@ -389,11 +399,14 @@ fn estimate_target(
         });
         flow_slots.push(proposal);
     }
-    // A further frame whose flow or refinement fails only leaves the fit.
     let (scale_used, scale_only): (Vec<usize>, Vec<(Proposal, Baseline)>) = scale_frames
         .iter()
-        .filter_map(|&s| two_view(frames, poses, target, s, options, sigma, flows, &mut timings).ok().map(|v| (s, v)))
-        .map(|(s, (proposal, t_ts_initial, t_ts, _))| (s, (proposal, Baseline::new(&t_ts_initial, &t_ts))))
+        .zip(further)
+        .filter_map(|(&s, v)| v.ok().map(|v| (s, v)))
+        .map(|(s, v)| {
+            timings.add_two_view(&v.timings);
+            (s, (v.proposal, Baseline::new(&v.t_ts_initial, &v.t_ts)))
+        })
         .unzip();
     // Flow proposals by increasing baseline, then the external ones.
     let mut by_baseline: Vec<(usize, Proposal)> = flow_slots.into_iter().enumerate().collect();
@@ -447,20 +460,32 @@ pub fn fuse_slots(fusion: &dyn Fusion, image: &RgbImage, slots: &[Proposal], flo
     Ok((fused, scale_factor))
 }
 
+/// What [`two_view`] computes for one source.
+struct SourceView {
+    proposal: Proposal,
+    /// T_ts from the window's poses.
+    t_ts_initial: Pose,
+    /// T_ts the proposal was computed with.
+    t_ts: Pose,
+    refinement: Option<Refinement>,
+    /// Its flow, refinement and proposal times.
+    timings: Timings,
+}
+
+impl Timings {
+    /// Adds a source's flow, refinement and proposal times.
+    fn add_two_view(&mut self, t: &Timings) {
+        self.flow_ms += t.flow_ms;
+        self.refine_ms += t.refine_ms;
+        self.proposal_ms += t.proposal_ms;
+    }
+}
+
 /// The flow-to-depth proposal of `target` from `source` (flow, refinement when on, paper
-/// eq. 2-3), with the initial relative pose, the pose it was computed with and the
-/// refinement; adds its stage times.
-#[allow(clippy::too_many_arguments)]
-fn two_view(
-    frames: &[Frame],
-    poses: &[Pose],
-    target: usize,
-    source: usize,
-    options: &Options,
-    sigma: f64,
-    flows: &dyn FlowProvider,
-    timings: &mut Timings,
-) -> Result<(Proposal, Pose, Pose, Option<Refinement>)> {
+/// eq. 2-3) with its poses and stage times. Each stage's result depends only on its
+/// inputs (their parallel sums are in a fixed order), not on what runs beside it.
+fn two_view(frames: &[Frame], poses: &[Pose], target: usize, source: usize, options: &Options, sigma: f64, flows: &dyn FlowProvider) -> Result<SourceView> {
+    let mut timings = Timings::default();
     let (tf, sf) = (&frames[target], &frames[source]);
     let t_ts_initial = relative_pose(&poses[target], &poses[source]);
     let prior = PosePrior { k_target: tf.intrinsics, k_source: sf.intrinsics, t_ts: t_ts_initial };
@@ -479,7 +504,7 @@ fn two_view(
     let clock = Instant::now();
     let proposal = flow_to_depth(&flow, &TwoView { k_target: &tf.intrinsics, k_source: &sf.intrinsics, t_ts: &t_ts }, sigma);
     timings.proposal_ms += ms_since(clock);
-    Ok((proposal, t_ts_initial, t_ts, refinement))
+    Ok(SourceView { proposal, t_ts_initial, t_ts, refinement, timings })
 }
 
 /// External proposals must have the target's size, depths finite and >= 0, confidences

@@ -9,10 +9,11 @@ use flowdepth::Error;
 use flowdepth::camera::{relative_pose, rotation_error_deg};
 use flowdepth::eval::fusion_data::{PoseNoise, perturb_frames};
 use flowdepth::flow::builtin::{BuiltinFlow, Preset};
+use flowdepth::flow::{FlowProvider, PosePrior};
 use flowdepth::fusion::classical::ClassicalFusion;
 use flowdepth::fusion::onnx::{OnnxFusion, OnnxFusionOptions};
 use flowdepth::fusion::{Fusion, FusionMode, Fusions};
-use flowdepth::grid::{Grid, ScalarMap};
+use flowdepth::grid::{FlowField, Grid, ScalarMap};
 use flowdepth::pipeline::{ExternalProposal, Frame, MAX_SCALE_SOURCES, Options, Request, ScaleFrom, SourceResult, TargetResult, estimate};
 use flowdepth::scale::poses_weight;
 use flowdepth::proposal::Proposal;
@@ -246,6 +247,58 @@ fn further_frames_fit_the_poses_scale() {
     assert!(errors[1] < 0.6 * errors[0], "summed |ln scale error| with 0 and 8 further frames: {errors:?}");
     let e = Options { scale_sources: MAX_SCALE_SOURCES + 1, ..Options::default() }.validate().unwrap_err().to_string();
     assert!(e.contains("options.scale_sources: must be at most 64 frames, got 65"), "{e}");
+}
+
+/// A flow provider that fails for `fail` sources, the first of them only after the others
+/// have failed, so that their errors come first in time.
+struct FailingFlows(Vec<usize>);
+
+impl FlowProvider for FailingFlows {
+    fn flow(&self, frames: &[Frame], target: usize, source: usize, prior: &PosePrior) -> flowdepth::Result<FlowField> {
+        if self.0.first() == Some(&source) {
+            std::thread::sleep(std::time::Duration::from_millis(200));
+        }
+        if self.0.contains(&source) {
+            return Err(Error::invalid(format!("flow[{source}]"), "no flow"));
+        }
+        BuiltinFlow::new(Preset::Fast).flow(frames, target, source, prior)
+    }
+}
+
+/// A target's sources and further frames are computed at once: the outputs do not depend on
+/// the thread count, and of several failing sources the first in source order (back, then
+/// forward) is the error, whichever fails first.
+#[test]
+fn sources_computed_at_once_give_the_one_thread_answer_and_the_first_error() {
+    let (mut rng, frames, _) = video(5);
+    let noisy = perturb_frames(&frames, VIDEO_TARGET, &BENCH_NOISE, true, &mut rng);
+    let opts = Options { sources_per_side: 2, scale_from: ScaleFrom::Poses, scale_sources: 4, ..options(FusionMode::Classical) };
+    let request = Request { frames: &noisy, targets: Some(&[VIDEO_TARGET]), options: &opts, external: &BTreeMap::new() };
+    let on = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        pool.install(|| estimate(&request, &BuiltinFlow::new(Preset::Fast), &Fusions::new(None))).unwrap().remove(0)
+    };
+    let one = on(1);
+    assert_eq!((one.sources.len(), one.scale_sources.len()), (4, 4));
+    for threads in [2, 3] {
+        let r = on(threads);
+        assert_eq!((&r.depth, &r.confidence), (&one.depth, &one.confidence), "{threads} threads");
+        assert_eq!(r.slots, one.slots);
+        assert_eq!((&r.scale_sources, r.scale_factor), (&one.scale_sources, one.scale_factor));
+        let poses = |r: &TargetResult| r.sources.iter().map(|s| (s.index, s.t_ts)).collect::<Vec<_>>();
+        assert_eq!(poses(&r), poses(&one));
+    }
+    let order: Vec<usize> = one.sources.iter().map(|s| s.index).collect();
+    assert!(order.windows(2).all(|w| w[0] != w[1]));
+    let (first, last) = (order[0], order[3]);
+    for failing in [vec![first, last], vec![last]] {
+        let e = estimate(&request, &FailingFlows(failing.clone()), &Fusions::new(None)).unwrap_err().to_string();
+        assert!(e.contains(&format!("flow[{}]", failing[0])), "{failing:?}: {e}");
+    }
+    // A further frame that fails only leaves the fit.
+    let further = one.scale_sources[0];
+    let r = estimate(&request, &FailingFlows(vec![further]), &Fusions::new(None)).unwrap().remove(0);
+    assert_eq!(r.scale_sources, one.scale_sources[1..]);
 }
 
 /// What the test models compute from slot 0's depth `depth` (`w` x `h`) at network
