@@ -20,7 +20,7 @@ use crate::select::ScenePreset;
 pub fn run<F: FlowEstimator>(flow: &F, fusions: &Fusions, runs: usize) -> Result<String> {
     let mut out = String::new();
     let fusion = fusions.default_mode();
-    let _ = writeln!(out, "end-to-end latency, one target with 2 sources, flow `{}`, refinement on, fusion `{fusion:?}`, median of {runs} runs\n", flow.name());
+    let _ = writeln!(out, "end-to-end latency, one target with 2 sources (computed at once: the flow, refine and proposal columns sum the two), flow `{}`, refinement on, fusion `{fusion:?}`, median of {runs} runs\n", flow.name());
     let _ = writeln!(out, "| size | flow ms | refine ms | proposal ms | fusion ms | total ms |\n|---|---|---|---|---|---|");
     for (setting, w, h) in [(ScenePreset::Outdoor, 1241, 376), (ScenePreset::Indoor, 640, 480)] {
         let mut rng = ChaCha8Rng::seed_from_u64(5);
