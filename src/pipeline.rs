@@ -379,8 +379,8 @@ fn estimate_target(
     // Every two-view computation of the target at once: the sources' (the first error in
     // source order fails the target) and the further frames' (one whose flow or refinement
     // fails only leaves the fit).
-    let others: Vec<usize> = pairs.iter().map(|&(s, _)| s).chain(scale_frames.iter().copied()).collect();
-    let mut views: Vec<Result<SourceView>> = others.par_iter().map(|&s| two_view(frames, poses, target, s, options, sigma, flows)).collect();
+    let other_frames: Vec<usize> = pairs.iter().map(|&(s, _)| s).chain(scale_frames.iter().copied()).collect();
+    let mut views: Vec<Result<SourceView>> = other_frames.par_iter().map(|&s| two_view(frames, poses, target, s, options, sigma, flows)).collect();
     let further = views.split_off(pairs.len());
     let views: Vec<SourceView> = views.into_iter().collect::<Result<_>>()?;
     let mut flow_slots = Vec::new();
