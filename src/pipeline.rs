@@ -402,10 +402,10 @@ fn estimate_target(
     let (scale_used, scale_only): (Vec<usize>, Vec<(Proposal, Baseline)>) = scale_frames
         .iter()
         .zip(further)
-        .filter_map(|(&s, v)| v.ok().map(|v| (s, v)))
-        .map(|(s, v)| {
+        .filter_map(|(&s, v)| {
+            let v = v.ok()?;
             timings.add_two_view(&v.timings);
-            (s, (v.proposal, Baseline::new(&v.t_ts_initial, &v.t_ts)))
+            Some((s, (v.proposal, Baseline::new(&v.t_ts_initial, &v.t_ts))))
         })
         .unzip();
     // Flow proposals by increasing baseline, then the external ones.

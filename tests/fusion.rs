@@ -249,8 +249,8 @@ fn further_frames_fit_the_poses_scale() {
     assert!(e.contains("options.scale_sources: must be at most 64 frames, got 65"), "{e}");
 }
 
-/// A flow provider that fails for `fail` sources, the first of them only after the others
-/// have failed, so that their errors come first in time.
+/// A flow provider that fails for the frames it lists, the first of them only after the
+/// others have failed, so that their errors come first in time.
 struct FailingFlows(Vec<usize>);
 
 impl FlowProvider for FailingFlows {
