@@ -16,6 +16,12 @@ pub type Pose = IsometryMatrix3<f64>;
 /// store rotations to a few decimals (7-Scenes: 1.8e-4); they are projected onto SO(3).
 pub const ROTATION_TOLERANCE: f64 = 1e-3;
 
+/// Narrowest and widest angle of view, in degrees, that a frame's intrinsics may give
+/// across its width (from fx) and its height (from fy). Outside them the numbers are not
+/// a pinhole camera's in pixels: normalised intrinsics (fx ~ 0.6) or a focal length in
+/// millimetres give almost 180 degrees, and the proposals would be empty or wrong.
+pub const FIELD_OF_VIEW_DEG: (f64, f64) = (1.0, 170.0);
+
 /// Pinhole intrinsics in pixels.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -56,6 +62,35 @@ impl Intrinsics {
         for (name, v) in [("fx", self.fx), ("fy", self.fy)] {
             if v <= 0.0 {
                 return Err(Error::invalid(format!("{field}.{name}"), format!("focal length must be positive, got {v}")));
+            }
+        }
+        Ok(())
+    }
+
+    /// Checks valid intrinsics ([`Intrinsics::validate`]) against the `width` x `height`
+    /// image they come with: the principal point lies inside it (-0.5 <= c <= size - 0.5,
+    /// pixel centres at integers) and the angle of view across each side is within
+    /// [`FIELD_OF_VIEW_DEG`].
+    pub fn validate_for_image(&self, width: usize, height: usize, field: &str) -> Result<()> {
+        self.validate(field)?;
+        let inside = |c: f64, n: usize| (-0.5..=n as f64 - 0.5).contains(&c);
+        if !inside(self.cx, width) || !inside(self.cy, height) {
+            return Err(Error::invalid(
+                field,
+                format!("principal point ({}, {}) lies outside the {width}x{height} image", self.cx, self.cy),
+            ));
+        }
+        let (narrowest, widest) = FIELD_OF_VIEW_DEG;
+        for (name, f, side, n) in [("fx", self.fx, "width", width), ("fy", self.fy, "height", height)] {
+            let degrees = (2.0 * (n as f64 / (2.0 * f)).atan()).to_degrees();
+            if !(narrowest..=widest).contains(&degrees) {
+                return Err(Error::invalid(
+                    format!("{field}.{name}"),
+                    format!(
+                        "{name} = {f} gives a {degrees:.3} degree angle of view across the image {side} of {n} px, \
+                         outside {narrowest}-{widest} degrees: intrinsics are in pixels of this image"
+                    ),
+                ));
             }
         }
         Ok(())
@@ -198,6 +233,27 @@ mod tests {
         assert!(pose_from_rows(&r, "p").unwrap_err().to_string().contains("last row"));
         let k = Intrinsics { fx: 0.0, fy: 1.0, cx: 0.0, cy: 0.0 };
         assert_eq!(k.validate("frames[1].intrinsics").unwrap_err().to_string(), "frames[1].intrinsics.fx: focal length must be positive, got 0");
+    }
+
+    #[test]
+    fn intrinsics_must_fit_their_image() {
+        let kitti = Intrinsics { fx: 707.0912, fy: 707.0912, cx: 601.8873, cy: 183.1104 };
+        kitti.validate_for_image(1226, 370, "k").unwrap();
+        let check = |k: Intrinsics| k.validate_for_image(1226, 370, "frames[2].intrinsics").unwrap_err().to_string();
+        // Normalised intrinsics: about 179.9 degrees across the width.
+        let e = check(Intrinsics { fx: 707.0912 / 1226.0, fy: 707.0912 / 370.0, cx: 601.8873 / 1226.0, cy: 183.1104 / 370.0 });
+        assert!(e.starts_with("frames[2].intrinsics.fx: fx = 0.57"), "{e}");
+        assert!(e.contains("angle of view across the image width of 1226 px, outside 1-170 degrees"), "{e}");
+        // A focal length far too long for the image: 0.000 degrees across its height.
+        let e = check(Intrinsics { fy: 1e9, ..kitti });
+        assert!(e.starts_with("frames[2].intrinsics.fy: fy = 1000000000 gives a 0.000 degree angle of view across the image height of 370 px"), "{e}");
+        let e = check(Intrinsics { cx: 1226.0, ..kitti });
+        assert_eq!(e, "frames[2].intrinsics: principal point (1226, 183.1104) lies outside the 1226x370 image");
+        assert!(check(Intrinsics { fx: f64::NAN, ..kitti }).contains("NaN is not a finite number"));
+        // The limits themselves are accepted: 170 and 1 degree across the width.
+        let at = |deg: f64| 1226.0 / 2.0 / (deg.to_radians() / 2.0).tan();
+        Intrinsics { fx: at(170.0) * (1.0 + 1e-12), ..kitti }.validate_for_image(1226, 370, "k").unwrap();
+        Intrinsics { fx: at(1.0) * (1.0 - 1e-12), ..kitti }.validate_for_image(1226, 370, "k").unwrap();
     }
 
     #[test]

@@ -259,16 +259,17 @@ pub struct TargetResult {
     pub timings: Timings,
 }
 
-/// Checks a window: at least one frame, unique names, valid intrinsics and images.
+/// Checks a window: at least one frame, unique names, images, and intrinsics that fit
+/// them ([`Intrinsics::validate_for_image`]).
 pub fn validate_window(frames: &[Frame]) -> Result<()> {
     if frames.is_empty() {
         return Err(Error::invalid("frames", "the window has no frames"));
     }
     for (i, f) in frames.iter().enumerate() {
-        f.intrinsics.validate(&format!("frames[{i}].intrinsics"))?;
         if f.image.is_empty() {
             return Err(Error::invalid(format!("frames[{i}].image"), "image is empty"));
         }
+        f.intrinsics.validate_for_image(f.image.width, f.image.height, &format!("frames[{i}].intrinsics"))?;
         if let Some(j) = frames[..i].iter().position(|g| g.name == f.name) {
             return Err(Error::invalid(format!("frames[{i}].name"), format!("'{}' is also the name of frames[{j}]", f.name)));
         }

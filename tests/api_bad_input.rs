@@ -108,6 +108,12 @@ fn cases() -> Vec<Case> {
         json_case("zero focal length", with(base(), |r| r["frames"][0]["intrinsics"]["fx"] = json!(0.0)), 400, &["frames[0].intrinsics.fx", "focal length must be positive"]),
         json_case("negative focal length", with(base(), |r| r["frames"][2]["intrinsics"]["fy"] = json!(-100.0)), 400, &["frames[2].intrinsics.fy", "focal length must be positive"]),
         json_case("principal point outside the image", with(base(), |r| r["frames"][1]["intrinsics"]["cx"] = json!(480.0)), 400, &["frames[1].intrinsics", "principal point", "outside the 48x36 image"]),
+        json_case("normalised intrinsics", with(base(), |r| {
+            let k = &mut r["frames"][1]["intrinsics"];
+            for (key, size) in [("fx", 48.0), ("cx", 48.0), ("fy", 36.0), ("cy", 36.0)] {
+                k[key] = json!(k[key].as_f64().unwrap() / size);
+            }
+        }), 400, &["frames[1].intrinsics.fx", "degree angle of view across the image width of 48 px, outside 1-170 degrees", "in pixels of this image"]),
         json_case("infinite number in JSON", Value::Null, 400, &["number out of range"]),
         json_case("target index out of range", with(base(), |r| r["targets"] = json!([9])), 400, &["targets[0]", "frame 9 is out of range"]),
         json_case("duplicated target", with(base(), |r| r["targets"] = json!([2, 2])), 400, &["targets[1]", "listed twice"]),

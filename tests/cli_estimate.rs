@@ -173,6 +173,8 @@ fn bad_input_is_a_one_line_error_with_exit_code_2_and_no_outputs() {
     assert_rejected(|dir, _| std::fs::write(dir.join("img/source.png"), b"not a png").unwrap(), "img/source.png:");
     assert_rejected(|_, m| m["frames"][0]["intrinsics"]["fz"] = json!(1.0), "frames[0].intrinsics.fz: unknown field `fz`");
     assert_rejected(|_, m| m["frames"][0]["intrinsics"]["fx"] = json!(-5.0), "frames[0].intrinsics.fx: focal length must be positive");
+    assert_rejected(|_, m| m["frames"][0]["intrinsics"]["fx"] = json!(0.6), "frames[0].intrinsics.fx: fx = 0.6 gives a 179.");
+    assert_rejected(|_, m| m["frames"][1]["intrinsics"]["cy"] = json!(-3.0), "frames[1].intrinsics: principal point (");
     assert_rejected(|_, m| m["frames"][1]["c2w"][0][1] = json!(0.5), "frames[1].c2w: rotation is not orthonormal");
     assert_rejected(|_, m| { m["frames"][1].as_object_mut().unwrap().remove("c2w"); }, "frames[1].c2w: missing");
     assert_rejected(|_, m| m["targets"] = json!(["nope"]), "targets[0]: no frame is named 'nope'");

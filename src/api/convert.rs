@@ -202,19 +202,6 @@ pub fn decode_image(image: &ImageInput, field: &str, limits: &Limits) -> Result<
     }
 }
 
-/// Checks the principal point lies inside the image: -0.5 <= c <= size - 0.5 (pixel
-/// centres at integers, so the image spans [-0.5, size - 0.5]).
-fn check_principal_point(k: &Intrinsics, width: usize, height: usize, field: &str) -> Result<()> {
-    let inside = |c: f64, n: usize| (-0.5..=n as f64 - 0.5).contains(&c);
-    if !inside(k.cx, width) || !inside(k.cy, height) {
-        return Err(Error::invalid(
-            field,
-            format!("principal point ({}, {}) lies outside the {width}x{height} image", k.cx, k.cy),
-        ));
-    }
-    Ok(())
-}
-
 /// Decodes and validates frame `i`: image, intrinsics (its own, else `default`), pose.
 pub fn decode_frame(i: usize, frame: &FrameInput, default: Option<&Intrinsics>, limits: &Limits) -> Result<Frame> {
     let field = |name: &str| format!("frames[{i}].{name}");
@@ -223,7 +210,6 @@ pub fn decode_frame(i: usize, frame: &FrameInput, default: Option<&Intrinsics>, 
         .intrinsics
         .or(default.copied())
         .ok_or_else(|| Error::invalid(field("intrinsics"), "missing: give intrinsics for the frame or for the whole window"))?;
-    k.validate(&field("intrinsics"))?;
     let pose = frame.pose.as_ref().ok_or_else(|| Error::invalid(field("pose"), "missing: every frame needs a 4x4 pose"))?;
     if pose.matrix.len() != 16 {
         return Err(Error::invalid(field("pose"), format!("expected 16 numbers (a 4x4 matrix row by row), got {}", pose.matrix.len())));
@@ -231,7 +217,7 @@ pub fn decode_frame(i: usize, frame: &FrameInput, default: Option<&Intrinsics>, 
     let rows: [[f64; 4]; 4] = std::array::from_fn(|r| std::array::from_fn(|c| pose.matrix[r * 4 + c]));
     let c2w = to_camera_to_world(pose_from_rows(&rows, &field("pose"))?, pose.convention);
     let image = decode_image(image, &field("image"), limits)?;
-    check_principal_point(&k, image.width, image.height, &field("intrinsics"))?;
+    k.validate_for_image(image.width, image.height, &field("intrinsics"))?;
     let name = frame.name.clone().filter(|n| !n.is_empty()).unwrap_or_else(|| format!("{i:03}"));
     Ok(Frame { name, image, intrinsics: k, c2w })
 }
