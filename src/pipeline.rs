@@ -442,8 +442,16 @@ fn estimate_target(
 /// Fuses a target's `slots` (the first `flow_count` of them flow proposals) and gives the
 /// fused depth the scale `scale_from` says (`poses_scale`: the fit, where there is one);
 /// returns the factor applied.
+///
+/// Where no slot has a pixel with confidence > 0 (every source's proposal came out empty
+/// and no external proposal was sent), the network's depth is its guess from the image
+/// alone, at the scale it learnt from the training scenes' look: nothing the client sent
+/// supports it, so its confidence is 0 everywhere (the depth stays, dense).
 pub fn fuse_slots(fusion: &dyn Fusion, image: &RgbImage, slots: &[Proposal], flow_count: usize, scale_from: ScaleFrom, poses_scale: Option<PosesScale>) -> Result<(Proposal, Option<f64>)> {
     let mut fused = fusion.fuse(image, slots)?;
+    if slots.iter().all(|p| p.confidence.data.iter().all(|&c| c <= 0.0)) {
+        fused.confidence.data.fill(0.0);
+    }
     // The fitted scale where there is one, else the slots' own.
     let to_poses = || factor_to_proposals(&fused.depth, &slots[..flow_count]).map(|f| f * poses_scale.map_or(1.0, |p| p.gamma));
     let scale_factor = match scale_from {

@@ -14,7 +14,7 @@ use flowdepth::fusion::classical::ClassicalFusion;
 use flowdepth::fusion::onnx::{OnnxFusion, OnnxFusionOptions};
 use flowdepth::fusion::{Fusion, FusionMode, Fusions};
 use flowdepth::grid::{FlowField, Grid, ScalarMap};
-use flowdepth::pipeline::{ExternalProposal, Frame, MAX_SCALE_SOURCES, Options, Request, ScaleFrom, SourceResult, TargetResult, estimate};
+use flowdepth::pipeline::{ExternalProposal, Frame, MAX_SCALE_SOURCES, Options, Request, ScaleFrom, SourceResult, TargetResult, estimate, fuse_slots};
 use flowdepth::scale::poses_weight;
 use flowdepth::proposal::Proposal;
 use flowdepth::refine::RefineOptions;
@@ -406,6 +406,27 @@ fn onnx_fusion_feeds_ln_s_to_models_that_take_it() {
     }
     // Without proposals s = 1 and ln s = 0: depth 1.
     assert!(net.fuse(&image, &[]).unwrap().depth.data.iter().all(|&d| (d - 1.0).abs() < 1e-6));
+}
+
+#[test]
+fn without_any_proposal_pixel_the_fused_confidence_is_zero() {
+    let net = OnnxFusion::load(&test_model("fusion_log_s"), &OnnxFusionOptions::default()).unwrap();
+    let (w, h) = (21, 13);
+    let image = Grid::filled(w, h, [10u8, 20, 30]);
+    let empty = Proposal { depth: Grid::filled(w, h, 0.0), confidence: Grid::filled(w, h, 0.0) };
+    let mut one_pixel = empty.clone();
+    one_pixel.depth.data[7] = 2.0;
+    one_pixel.confidence.data[7] = 0.8;
+    let fuse = |slots: &[Proposal]| fuse_slots(&net, &image, slots, 2, ScaleFrom::Fusion, None).unwrap().0;
+    let bare = [empty.clone(), empty.clone()];
+    assert!(net.fuse(&image, &bare).unwrap().confidence.data.iter().all(|&c| c > 0.5), "the test needs a network confident without proposals");
+    let guess = fuse(&bare);
+    assert!(guess.confidence.data.iter().all(|&c| c == 0.0));
+    assert_eq!(guess.depth, net.fuse(&image, &bare).unwrap().depth, "the image-only depth stays");
+    assert!(guess.depth.data.iter().all(|&d| d > 0.0), "dense");
+    // One supported pixel is enough for the network's own confidence.
+    let supported = [one_pixel, empty];
+    assert_eq!(fuse(&supported).confidence, net.fuse(&image, &supported).unwrap().confidence);
 }
 
 #[test]
