@@ -59,12 +59,30 @@ impl RefineOptions {
         if self.max_pixels == 0 || self.max_rounds == 0 || self.max_iterations == 0 {
             return Err(Error::invalid("options.refine_options", "max_pixels, max_rounds and max_iterations must be >= 1"));
         }
-        if let Some(sd) = self.rotation_prior_deg && !(sd.is_finite() && sd > 0.0) {
-            return Err(Error::invalid("options.refine_options.rotation_prior_deg", format!("must be a finite number > 0, got {sd}")));
+        if self.max_rounds > MAX_ROUNDS || self.max_iterations > MAX_ITERATIONS {
+            return Err(Error::invalid(
+                "options.refine_options",
+                format!("max_rounds must be at most {MAX_ROUNDS} and max_iterations at most {MAX_ITERATIONS}, got {} and {}", self.max_rounds, self.max_iterations),
+            ));
+        }
+        let (narrowest, widest) = ROTATION_PRIOR_RANGE_DEG;
+        if let Some(sd) = self.rotation_prior_deg && !(narrowest..=widest).contains(&sd) {
+            return Err(Error::invalid("options.refine_options.rotation_prior_deg", format!("must be between {narrowest} and {widest} degrees, got {sd}")));
         }
         Ok(())
     }
 }
+
+/// Most L-BFGS runs and iterations per run a request may ask for: far more than the
+/// refinement uses (it stops once the objective stops improving; the defaults are 6 and
+/// 60), and a bound on how long one request holds a worker.
+pub const MAX_ROUNDS: usize = 100;
+pub const MAX_ITERATIONS: u64 = 10_000;
+
+/// Range of the rotation prior's standard deviation, degrees: no instrument knows a
+/// rotation better than the lower end (far below it kappa / sigma_R^2 overflows), and past
+/// a half turn there is nothing left to constrain.
+pub const ROTATION_PRIOR_RANGE_DEG: (f64, f64) = (1e-3, 180.0);
 
 /// kappa of the rotation prior, in units of mean confidence: chosen on 7-Scenes
 /// redkitchen frames 0-199 (training frames) with poses perturbed by 1 deg / 5 cm, where
@@ -234,10 +252,14 @@ impl<'a> PoseProblem<'a> {
     }
 
     /// Cost -L / n and its gradient at y (cached: the line search asks for both).
-    fn evaluate(&self, y: &[f64]) -> (f64, Vec<f64>) {
+    ///
+    /// A cost or gradient that is not finite (a confidence scale or prior at the edge of
+    /// f64) is an error that ends the L-BFGS run, whose line search would otherwise never
+    /// end; the round keeps the best finite point.
+    fn evaluate(&self, y: &[f64]) -> std::result::Result<(f64, Vec<f64>), argmin::core::Error> {
         let mut book = self.best.lock().unwrap_or_else(|e| e.into_inner());
         if let Some((ly, cost, grad)) = &book.last && ly.as_slice() == y {
-            return (*cost, grad.clone());
+            return Ok((*cost, grad.clone()));
         }
         let pose = problem_pose(&self.base, y, self.t_norm);
         let view = TwoView { k_target: self.k_target, k_source: self.k_source, t_ts: &pose };
@@ -261,11 +283,14 @@ impl<'a> PoseProblem<'a> {
         let g_u = (og.grad_translation - uh * uh.dot(&og.grad_translation)) * (self.t_norm / un);
         let grad = vec![g_w.x, g_w.y, g_w.z, -g_u.dot(&e1) * self.inv_pixels, -g_u.dot(&e2) * self.inv_pixels];
         book.evaluations += 1;
+        if !cost.is_finite() || grad.iter().any(|g| !g.is_finite()) {
+            return Err(argmin::core::Error::msg(format!("pose refinement: the objective is not finite ({cost})")));
+        }
         if book.point.as_ref().is_none_or(|(_, c)| cost < *c) {
             book.point = Some((y.to_vec(), cost));
         }
         book.last = Some((y.to_vec(), cost, grad.clone()));
-        (cost, grad)
+        Ok((cost, grad))
     }
 }
 
@@ -277,7 +302,7 @@ impl CostFunction for ProblemRef<'_, '_> {
     type Output = f64;
 
     fn cost(&self, y: &Self::Param) -> std::result::Result<f64, argmin::core::Error> {
-        Ok(self.0.evaluate(y).0)
+        self.0.evaluate(y).map(|(cost, _)| cost)
     }
 }
 
@@ -286,7 +311,7 @@ impl Gradient for ProblemRef<'_, '_> {
     type Gradient = Vec<f64>;
 
     fn gradient(&self, y: &Self::Param) -> std::result::Result<Vec<f64>, argmin::core::Error> {
-        Ok(self.0.evaluate(y).1)
+        self.0.evaluate(y).map(|(_, grad)| grad)
     }
 }
 
@@ -338,13 +363,13 @@ mod tests {
         let base = Pose::from_parts(initial.translation, Rotation3::new(Vector3::new(-0.004, 0.003, 0.002)) * initial.rotation);
         let problem = PoseProblem::new(&pixels, &s.k_target, &s.k_source, base, 2.0, RotationPrior::new(&initial, &options));
         let y = [0.002, -0.001, 0.003, 0.01, -0.02];
-        let (_, grad) = problem.evaluate(&y);
+        let (_, grad) = problem.evaluate(&y).unwrap();
         for i in 0..5 {
             let h = 1e-6;
             let (mut a, mut b) = (y.to_vec(), y.to_vec());
             a[i] += h;
             b[i] -= h;
-            let numeric = (problem.evaluate(&a).0 - problem.evaluate(&b).0) / (2.0 * h);
+            let numeric = (problem.evaluate(&a).unwrap().0 - problem.evaluate(&b).unwrap().0) / (2.0 * h);
             assert!((numeric - grad[i]).abs() <= 1e-4 * numeric.abs().max(1e-3), "component {i}: {numeric} vs {}", grad[i]);
         }
     }
@@ -366,10 +391,33 @@ mod tests {
     #[test]
     fn bad_prior_is_an_error() {
         let s = scene();
-        for sd in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+        for sd in [0.0, -1.0, f64::NAN, f64::INFINITY, 1e-300, 9e-4, 181.0, 1e300] {
             let options = RefineOptions { rotation_prior_deg: Some(sd), ..Default::default() };
             let e = refine_pose(&s.flow, &s.k_target, &s.k_source, &s.t_ts, 2.0, &options).unwrap_err();
-            assert!(e.to_string().contains("rotation_prior_deg"), "{e}");
+            assert!(e.to_string().contains("rotation_prior_deg: must be between 0.001 and 180 degrees"), "{e}");
         }
+        for sd in [1e-3, 180.0] {
+            let options = RefineOptions { rotation_prior_deg: Some(sd), ..Default::default() };
+            refine_pose(&s.flow, &s.k_target, &s.k_source, &s.t_ts, 2.0, &options).unwrap();
+        }
+        for options in [RefineOptions { max_rounds: 101, ..Default::default() }, RefineOptions { max_iterations: 10_001, ..Default::default() }] {
+            let e = refine_pose(&s.flow, &s.k_target, &s.k_source, &s.t_ts, 2.0, &options).unwrap_err();
+            assert!(e.to_string().contains("max_rounds must be at most 100 and max_iterations at most 10000"), "{e}");
+        }
+    }
+
+    #[test]
+    fn a_non_finite_objective_ends_the_search() {
+        // A prior whose kappa / sigma_R^2 overflowed (sigma_R = 1e-300 deg, before the range
+        // above) gave a NaN cost, and the line search never returned.
+        let s = scene();
+        let pixels = PixelSample::new(&s.flow, Sampling::at_most(s.flow.width, s.flow.height, 4096));
+        let prior = RotationPrior { initial: s.t_ts.rotation, stiffness: f64::INFINITY };
+        let problem = PoseProblem::new(&pixels, &s.k_target, &s.k_source, s.t_ts, 2.0, Some(prior));
+        assert!(problem.evaluate(&[0.0; 5]).is_err());
+        let solver = LBFGS::new(MoreThuenteLineSearch::new(), 7);
+        let run = Executor::new(ProblemRef(&problem), solver).configure(|state| state.param(vec![0.0; 5]).max_iters(60)).run();
+        assert!(run.is_err(), "the run ends with the evaluation's error");
+        assert!(problem.best.into_inner().unwrap().point.is_none(), "no non-finite point is kept");
     }
 }

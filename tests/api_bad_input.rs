@@ -188,7 +188,16 @@ fn cases() -> Vec<Case> {
         json_case("three sources per side", with(base(), |r| r["options"]["sources_per_side"] = json!(3)), 400, &["options.sources_per_side", "must be 1 or 2, got 3"]),
         json_case("negative rotation prior", with(base(), |r| r["options"]["refine_options"] = json!({"rotation_prior_deg": -1.0})), 400, &[
             "options.refine_options.rotation_prior_deg",
-            "must be a finite number > 0",
+            "must be between 0.001 and 180 degrees, got -1",
+        ]),
+        // Before its range was checked, this prior hung the worker in the line search.
+        json_case("rotation prior too narrow for f64", with(base(), |r| r["options"]["refine_options"] = json!({"rotation_prior_deg": 1e-300})), 400, &[
+            "options.refine_options.rotation_prior_deg",
+            "must be between 0.001 and 180 degrees",
+        ]),
+        json_case("refinement iterations past the cap", with(base(), |r| r["options"]["refine_options"] = json!({"max_iterations": 1_000_000_000u64})), 400, &[
+            "options.refine_options",
+            "max_iterations at most 10000",
         ]),
         json_case("onnx fusion without a model", with(base(), |r| r["options"]["fusion"] = json!("onnx")), 400, &["options.fusion", "no fusion model is loaded"]),
         json_case("onnx flow without a model", with(base(), |r| r["flow"] = json!({"backend": "onnx"})), 400, &["options.flow_backend", "no flow model is loaded"]),

@@ -373,5 +373,5 @@ fn bad_input_is_a_clear_error() {
     assert_eq!(e.status.code(), Some(2));
     let e = flowdepth().args(["eval", "--format", "icl_nuim", "--rotation-prior-deg", "0", "--root"]).arg(icl_root()).arg("--out").arg(&out).output().unwrap();
     assert_eq!(e.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&e.stderr).contains("rotation_prior_deg: must be a finite number > 0"), "{}", String::from_utf8_lossy(&e.stderr));
+    assert!(String::from_utf8_lossy(&e.stderr).contains("rotation_prior_deg: must be between 0.001 and 180 degrees, got 0"), "{}", String::from_utf8_lossy(&e.stderr));
 }
