@@ -231,6 +231,10 @@ pub struct Request<'a> {
     pub options: &'a Options,
     /// External proposals by target frame index.
     pub external: &'a BTreeMap<usize, Vec<ExternalProposal>>,
+    /// Past it the estimate stops at the next target or two-view computation with
+    /// [`Error::DeadlineExceeded`] (the service's request deadline, so that a worker does
+    /// not go on computing an answer nobody waits for); `None`: no limit.
+    pub deadline: Option<Instant>,
 }
 
 /// Depth and confidence for one target frame.
@@ -350,10 +354,18 @@ pub fn estimate(request: &Request, flows: &dyn FlowProvider, fusions: &Fusions) 
     let fusion = fusions.get(request.options.fusion)?;
     plan.into_iter()
         .map(|(target, sources)| {
+            check_deadline(request.deadline)?;
             let external = request.external.get(&target).map_or(&[][..], Vec::as_slice);
-            estimate_target(request.frames, &poses, &centres, target, sources, external, request.options, flows, fusion)
+            estimate_target(request.frames, &poses, &centres, target, sources, external, request.options, request.deadline, flows, fusion)
         })
         .collect()
+}
+
+fn check_deadline(deadline: Option<Instant>) -> Result<()> {
+    match deadline {
+        Some(d) if Instant::now() >= d => Err(Error::DeadlineExceeded("the request's deadline passed while it was being computed".into())),
+        _ => Ok(()),
+    }
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -365,6 +377,7 @@ fn estimate_target(
     sources: Sources,
     external: &[ExternalProposal],
     options: &Options,
+    deadline: Option<Instant>,
     flows: &dyn FlowProvider,
     fusion: &dyn Fusion,
 ) -> Result<TargetResult> {
@@ -381,7 +394,10 @@ fn estimate_target(
     // source order fails the target) and the further frames' (one whose flow or refinement
     // fails only leaves the fit).
     let other_frames: Vec<usize> = pairs.iter().map(|&(s, _)| s).chain(scale_frames.iter().copied()).collect();
-    let mut views: Vec<Result<SourceView>> = other_frames.par_iter().map(|&s| two_view(frames, poses, target, s, options, sigma, flows)).collect();
+    let mut views: Vec<Result<SourceView>> = other_frames
+        .par_iter()
+        .map(|&s| check_deadline(deadline).and_then(|()| two_view(frames, poses, target, s, options, sigma, flows)))
+        .collect();
     let further = views.split_off(pairs.len());
     let views: Vec<SourceView> = views.into_iter().collect::<Result<_>>()?;
     let mut flow_slots = Vec::new();

@@ -42,7 +42,7 @@ fn options(fusion: FusionMode) -> Options {
 
 fn run(frames: &[Frame], external: BTreeMap<usize, Vec<ExternalProposal>>, fusion: FusionMode) -> flowdepth::Result<Vec<TargetResult>> {
     let opts = options(fusion);
-    let request = Request { frames, targets: Some(&[2]), options: &opts, external: &external };
+    let request = Request { frames, targets: Some(&[2]), options: &opts, external: &external, deadline: None };
     estimate(&request, &BuiltinFlow::new(Preset::Fast), &Fusions::new(None))
 }
 
@@ -95,7 +95,7 @@ fn two_sources_per_side_fill_four_slots_and_give_way_to_external_ones() {
     let opts = Options { sources_per_side: 2, ..options(FusionMode::None) };
     let estimate_with = |external: Vec<ExternalProposal>, opts: &Options| {
         let external = BTreeMap::from([(4, external)]);
-        let request = Request { frames: &frames, targets: Some(&[4]), options: opts, external: &external };
+        let request = Request { frames: &frames, targets: Some(&[4]), options: opts, external: &external, deadline: None };
         estimate(&request, &BuiltinFlow::new(Preset::Fast), &Fusions::new(None))
     };
     let r = estimate_with(vec![], &opts).unwrap().remove(0);
@@ -141,7 +141,7 @@ fn a_target_s_proposals_are_brought_to_one_scale() {
     frames[4].c2w.translation.vector = c2 + 1.3 * (c4 - c2);
     let estimate_with = |align_scales: bool| {
         let opts = Options { refine_options: RefineOptions { align_scales, ..RefineOptions::default() }, ..options(FusionMode::None) };
-        let request = Request { frames: &frames, targets: Some(&[2]), options: &opts, external: &BTreeMap::new() };
+        let request = Request { frames: &frames, targets: Some(&[2]), options: &opts, external: &BTreeMap::new(), deadline: None };
         estimate(&request, &BuiltinFlow::new(Preset::Fast), &Fusions::new(None)).unwrap().remove(0)
     };
     fn source(r: &TargetResult, i: usize) -> &SourceResult {
@@ -167,7 +167,7 @@ fn a_target_s_proposals_are_brought_to_one_scale() {
     assert!((used(&one, 4) / used(&one, 0) / true_ratio - 1.0).abs() < 0.03, "|t| ratio {} vs true {true_ratio}", used(&one, 4) / used(&one, 0));
     // Without refinement nothing is aligned.
     let opts = Options { refine: false, ..options(FusionMode::None) };
-    let request = Request { frames: &frames, targets: Some(&[2]), options: &opts, external: &BTreeMap::new() };
+    let request = Request { frames: &frames, targets: Some(&[2]), options: &opts, external: &BTreeMap::new(), deadline: None };
     let r = estimate(&request, &BuiltinFlow::new(Preset::Fast), &Fusions::new(None)).unwrap().remove(0);
     assert!(r.sources.iter().all(|s| s.t_ts == s.t_ts_initial));
 }
@@ -211,7 +211,7 @@ fn smoothed_poses_undo_most_of_independent_pose_noise() {
     // The pipeline chooses and triangulates with the smoothed poses.
     let noisy = perturb_frames(&frames, target, &noise, true, &mut rng);
     let opts = Options { refine: false, pose_smoothing: 8, ..options(FusionMode::None) };
-    let request = Request { frames: &noisy, targets: Some(&[target]), options: &opts, external: &BTreeMap::new() };
+    let request = Request { frames: &noisy, targets: Some(&[target]), options: &opts, external: &BTreeMap::new(), deadline: None };
     let r = estimate(&request, &BuiltinFlow::new(Preset::Fast), &Fusions::new(None)).unwrap().remove(0);
     let poses = opts.poses(&noisy);
     assert_eq!(r.sources.len(), 2);
@@ -235,7 +235,7 @@ fn further_frames_fit_the_poses_scale() {
         let noisy = perturb_frames(&frames, target, &noise, true, &mut rng);
         for (k, scale_sources) in [0, 8].into_iter().enumerate() {
             let opts = Options { scale_from: ScaleFrom::Poses, scale_sources, ..options(FusionMode::Classical) };
-            let request = Request { frames: &noisy, targets: Some(&[target]), options: &opts, external: &BTreeMap::new() };
+            let request = Request { frames: &noisy, targets: Some(&[target]), options: &opts, external: &BTreeMap::new(), deadline: None };
             let r = estimate(&request, &BuiltinFlow::new(Preset::Fast), &Fusions::new(None)).unwrap().remove(0);
             let sources: Vec<usize> = r.sources.iter().map(|s| s.index).collect();
             assert_eq!(r.scale_sources.is_empty(), scale_sources == 0, "further frames {:?}", r.scale_sources);
@@ -273,7 +273,7 @@ fn sources_computed_at_once_give_the_one_thread_answer_and_the_first_error() {
     let (mut rng, frames, _) = video(5);
     let noisy = perturb_frames(&frames, VIDEO_TARGET, &BENCH_NOISE, true, &mut rng);
     let opts = Options { sources_per_side: 2, scale_from: ScaleFrom::Poses, scale_sources: 4, ..options(FusionMode::Classical) };
-    let request = Request { frames: &noisy, targets: Some(&[VIDEO_TARGET]), options: &opts, external: &BTreeMap::new() };
+    let request = Request { frames: &noisy, targets: Some(&[VIDEO_TARGET]), options: &opts, external: &BTreeMap::new(), deadline: None };
     let on = |threads: usize| {
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
         pool.install(|| estimate(&request, &BuiltinFlow::new(Preset::Fast), &Fusions::new(None))).unwrap().remove(0)
@@ -299,6 +299,40 @@ fn sources_computed_at_once_give_the_one_thread_answer_and_the_first_error() {
     let further = one.scale_sources[0];
     let r = estimate(&request, &FailingFlows(vec![further]), &Fusions::new(None)).unwrap().remove(0);
     assert_eq!(r.scale_sources, one.scale_sources[1..]);
+}
+
+/// A flow provider that takes 100 ms a pair and counts the pairs it was asked for.
+struct SlowFlows(std::sync::atomic::AtomicUsize);
+
+impl FlowProvider for SlowFlows {
+    fn flow(&self, frames: &[Frame], target: usize, source: usize, prior: &PosePrior) -> flowdepth::Result<FlowField> {
+        self.0.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        std::thread::sleep(std::time::Duration::from_millis(100));
+        BuiltinFlow::new(Preset::Fast).flow(frames, target, source, prior)
+    }
+}
+
+/// Past the request's deadline the pipeline stops: no further target or two-view
+/// computation starts, and the answer is DeadlineExceeded.
+#[test]
+fn past_its_deadline_an_estimate_stops_computing() {
+    let (frames, _) = room(6);
+    let opts = options(FusionMode::Classical);
+    let external = BTreeMap::new();
+    let all = |deadline| Request { frames: &frames, targets: None, options: &opts, external: &external, deadline };
+    let counted = |deadline| {
+        let flows = SlowFlows(Default::default());
+        let r = estimate(&all(deadline), &flows, &Fusions::new(None));
+        (r, flows.0.into_inner())
+    };
+    let (whole, pairs) = counted(None);
+    assert!(whole.unwrap().len() >= 3 && pairs >= 4, "the test needs several targets: {pairs} pairs");
+    let started = std::time::Instant::now();
+    let (cut, asked) = counted(Some(started + std::time::Duration::from_millis(150)));
+    assert!(matches!(cut, Err(Error::DeadlineExceeded(_))), "{cut:?}");
+    assert!(asked < pairs, "{asked} of {pairs} flows were computed");
+    let (late, none) = counted(Some(started));
+    assert!(matches!(late, Err(Error::DeadlineExceeded(_))) && none == 0, "{late:?} after {none} flows");
 }
 
 /// What the test models compute from slot 0's depth `depth` (`w` x `h`) at network
@@ -511,7 +545,7 @@ fn fusions_pick_the_requested_mode() {
     let (frames, _) = room(3);
     let opts = Options { fusion: None, ..options(FusionMode::Onnx) };
     let external = BTreeMap::new();
-    let r = estimate(&Request { frames: &frames, targets: Some(&[2]), options: &opts, external: &external }, &BuiltinFlow::new(Preset::Fast), &fusions).unwrap();
+    let r = estimate(&Request { frames: &frames, targets: Some(&[2]), options: &opts, external: &external, deadline: None }, &BuiltinFlow::new(Preset::Fast), &fusions).unwrap();
     assert_eq!(r[0].fusion, FusionMode::Onnx);
     assert!(r[0].depth.data.iter().all(|&d| d > 0.0), "the network output is dense");
 }
@@ -527,7 +561,7 @@ fn scale_from_poses_gives_the_fused_depth_the_proposals_scale() {
     let external = BTreeMap::from([(2, vec![ExternalProposal { depth: gt.clone(), confidence: None }])]);
     let run = |scale_from: ScaleFrom| {
         let opts = Options { scale_from, ..options(FusionMode::Onnx) };
-        estimate(&Request { frames: &frames, targets: Some(&[2]), options: &opts, external: &external }, &BuiltinFlow::new(Preset::Fast), &fusions).unwrap().remove(0)
+        estimate(&Request { frames: &frames, targets: Some(&[2]), options: &opts, external: &external, deadline: None }, &BuiltinFlow::new(Preset::Fast), &fusions).unwrap().remove(0)
     };
     let own = run(ScaleFrom::Fusion);
     let poses = run(ScaleFrom::Poses);

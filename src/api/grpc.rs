@@ -403,13 +403,13 @@ impl pb::depth_service_server::DepthService for GrpcApi {
                 let job_name = name.clone();
                 let outcome = state
                     .inference
-                    .run(deadline, move |engine, _| {
+                    .run(deadline, move |engine, ctx| {
                         let mut w = w.lock().unwrap_or_else(|p| p.into_inner());
                         let input = frame_input(seq as usize, frame.unwrap_or_default()).map(|mut f| {
                             f.name = Some(job_name.clone());
                             f
                         });
-                        let step = w.push(engine, seq, input, &metrics)?;
+                        let step = w.push(engine, seq, input, &metrics, ctx.deadline)?;
                         let response = match step.outcome {
                             TrackOutcome::Depth { result, encoded, names } => {
                                 let names: Vec<&str> = names.iter().map(String::as_str).collect();

@@ -72,7 +72,7 @@ impl Engine {
 
     /// Runs the pipeline on a decoded request: the client's flows where it sent them, the
     /// asked-for flow for the other pairs.
-    pub fn estimate(&self, prepared: &mut Prepared) -> Result<Vec<TargetResult>> {
+    pub fn estimate(&self, prepared: &mut Prepared, deadline: Instant) -> Result<Vec<TargetResult>> {
         let estimator = self.flow_for(&prepared.flow)?;
         let flows = SuppliedFlows { flows: std::mem::take(&mut prepared.supplied), fallback: estimator };
         let request = Request {
@@ -80,6 +80,7 @@ impl Engine {
             targets: prepared.targets.as_deref(),
             options: &prepared.options,
             external: &prepared.external,
+            deadline: Some(deadline),
         };
         pipeline::estimate(&request, &flows, &self.fusions)
     }
@@ -91,7 +92,7 @@ impl Engine {
         let (frames, _) = crate::eval::fusion_data::synthetic_sequence(&mut rng, ScenePreset::Indoor, 64, 48, 3);
         let options = pipeline::Options { scene: ScenePreset::Indoor, ..pipeline::Options::default() };
         let external = Default::default();
-        let request = Request { frames: &frames, targets: None, options: &options, external: &external };
+        let request = Request { frames: &frames, targets: None, options: &options, external: &external, deadline: None };
         let results = pipeline::estimate(&request, &self.default_flow, &self.fusions)?;
         if results.is_empty() {
             return Err(Error::Internal("warm-up produced no result".into()));
@@ -109,6 +110,8 @@ impl Engine {
 pub struct JobContext {
     /// Time spent waiting in the queue, ms.
     pub queue_ms: f64,
+    /// The job's deadline: the pipeline stops computing past it.
+    pub deadline: Instant,
 }
 
 type Job = Box<dyn FnOnce(&Engine) + Send>;
@@ -179,7 +182,7 @@ impl Inference {
                 Some(Err(Error::DeadlineExceeded(format!("the request waited {:.0} ms in the queue, past its deadline", waited.as_secs_f64() * 1e3))))
             } else {
                 let started = Instant::now();
-                let ctx = JobContext { queue_ms: waited.as_secs_f64() * 1e3 };
+                let ctx = JobContext { queue_ms: waited.as_secs_f64() * 1e3, deadline };
                 let r = catch_unwind(AssertUnwindSafe(|| f(engine, ctx))).unwrap_or_else(|panic| {
                     let what = panic
                         .downcast_ref::<&str>()
@@ -291,7 +294,7 @@ pub fn estimate_job<R>(
     let mut prepared = prepare(parse()?, &engine.limits)?;
     timings.decode_ms = ms_since(started);
     metrics.observe_stage_ms("decode", timings.decode_ms);
-    let results = engine.estimate(&mut prepared)?;
+    let results = engine.estimate(&mut prepared, ctx.deadline)?;
     timings.add_targets(&results);
     for (stage, ms) in [("flow", timings.flow_ms), ("refine", timings.refine_ms), ("proposal", timings.proposal_ms), ("fusion", timings.fusion_ms)] {
         metrics.observe_stage_ms(stage, ms);

@@ -96,9 +96,9 @@ impl TrackWindow {
         }
     }
 
-    /// Adds frame number `sequence` of the stream and estimates its depth when it has a
-    /// source. Bad input is a skip; only a failure of the server is an error.
-    pub fn push(&mut self, engine: &Engine, sequence: u64, input: Result<FrameInput>, metrics: &Metrics) -> Result<TrackStep> {
+    /// Adds frame number `sequence` of the stream and estimates its depth, by `deadline`,
+    /// when it has a source. Bad input is a skip; only a failure of the server is an error.
+    pub fn push(&mut self, engine: &Engine, sequence: u64, input: Result<FrameInput>, metrics: &Metrics, deadline: std::time::Instant) -> Result<TrackStep> {
         let started = std::time::Instant::now();
         let decoded = input.and_then(|f| decode_frame(sequence as usize, &f, None, &engine.limits));
         let frame = match decoded {
@@ -140,7 +140,7 @@ impl TrackWindow {
             Err(e) => return Ok(self.skip(SkipKind::InvalidFrame, e.to_string())),
         };
         let external = Default::default();
-        let request = Request { frames, targets: Some(&[target]), options: &self.options, external: &external };
+        let request = Request { frames, targets: Some(&[target]), options: &self.options, external: &external, deadline: Some(deadline) };
         let mut results = match pipeline::estimate(&request, estimator, &engine.fusions) {
             Ok(r) => r,
             Err(e) => return self.skip_or_fail(e),
