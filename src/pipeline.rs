@@ -231,8 +231,8 @@ pub struct Request<'a> {
     pub options: &'a Options,
     /// External proposals by target frame index.
     pub external: &'a BTreeMap<usize, Vec<ExternalProposal>>,
-    /// Past it the estimate stops at the next target or two-view computation with
-    /// [`Error::DeadlineExceeded`] (the service's request deadline, so that a worker does
+    /// Past it the estimate stops before its next two-view computation (flow, refinement,
+    /// proposal) with [`Error::DeadlineExceeded`] (the service's request deadline, so that a worker does
     /// not go on computing an answer nobody waits for); `None`: no limit.
     pub deadline: Option<Instant>,
 }
@@ -354,7 +354,6 @@ pub fn estimate(request: &Request, flows: &dyn FlowProvider, fusions: &Fusions) 
     let fusion = fusions.get(request.options.fusion)?;
     plan.into_iter()
         .map(|(target, sources)| {
-            check_deadline(request.deadline)?;
             let external = request.external.get(&target).map_or(&[][..], Vec::as_slice);
             estimate_target(request.frames, &poses, &centres, target, sources, external, request.options, request.deadline, flows, fusion)
         })

@@ -312,8 +312,8 @@ impl FlowProvider for SlowFlows {
     }
 }
 
-/// Past the request's deadline the pipeline stops: no further target or two-view
-/// computation starts, and the answer is DeadlineExceeded.
+/// Past the request's deadline the pipeline stops: no further two-view computation starts,
+/// and the answer is DeadlineExceeded.
 #[test]
 fn past_its_deadline_an_estimate_stops_computing() {
     let (frames, _) = room(6);
