@@ -210,6 +210,8 @@ pub fn decode_frame(i: usize, frame: &FrameInput, default: Option<&Intrinsics>, 
         .intrinsics
         .or(default.copied())
         .ok_or_else(|| Error::invalid(field("intrinsics"), "missing: give intrinsics for the frame or for the whole window"))?;
+    // Their own numbers before the image is decoded; against its size after.
+    k.validate(&field("intrinsics"))?;
     let pose = frame.pose.as_ref().ok_or_else(|| Error::invalid(field("pose"), "missing: every frame needs a 4x4 pose"))?;
     if pose.matrix.len() != 16 {
         return Err(Error::invalid(field("pose"), format!("expected 16 numbers (a 4x4 matrix row by row), got {}", pose.matrix.len())));
