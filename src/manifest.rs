@@ -86,8 +86,7 @@ pub fn load_window(path: &Path) -> Result<Window> {
         std::io::ErrorKind::NotFound => Error::file(path, "file not found"),
         _ => Error::file(path, e),
     })?;
-    let manifest: ManifestFile = serde_path_to_error::deserialize(&mut serde_json::Deserializer::from_slice(&bytes))
-        .map_err(|e| Error::file(path, describe_json_error(&e)))?;
+    let manifest: ManifestFile = from_json(&bytes).map_err(|e| Error::file(path, e))?;
     let base = path.parent().unwrap_or(Path::new("."));
     let in_manifest = |e: Error| match e {
         Error::InvalidInput { field, message } => Error::file(path, format!("{field}: {message}")),
@@ -147,17 +146,34 @@ pub fn load_window(path: &Path) -> Result<Window> {
     Ok(Window { frames, targets, external, options: manifest.options })
 }
 
-/// The field a JSON error is about (`frames[2].intrinsics`), or `None` where the text is
-/// not JSON at all (syntax, truncation) or the error is about the whole document.
-pub fn json_error_field(e: &serde_path_to_error::Error<serde_json::Error>) -> Option<String> {
-    let path = e.path().to_string();
-    (!(e.inner().is_syntax() || e.inner().is_eof() || path == ".")).then_some(path)
+/// What is wrong with a JSON document: the field a type error is about
+/// (`frames[2].intrinsics`; `None` where the text is not JSON at all, is truncated, goes on
+/// after the document, or the error is about the whole document) and serde's message.
+#[derive(Debug)]
+pub struct JsonError {
+    pub field: Option<String>,
+    pub message: String,
 }
 
-/// "frames[2].intrinsics: unknown field `fz`, expected one of ... at line 4 column 9".
-fn describe_json_error(e: &serde_path_to_error::Error<serde_json::Error>) -> String {
-    match json_error_field(e) {
-        Some(field) => format!("{field}: {}", e.inner()),
-        None => format!("invalid JSON: {}", e.inner()),
+impl std::fmt::Display for JsonError {
+    /// "frames[2].intrinsics: unknown field `fz`, expected one of ... at line 4 column 9".
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match &self.field {
+            Some(field) => write!(f, "{field}: {}", self.message),
+            None => write!(f, "invalid JSON: {}", self.message),
+        }
     }
+}
+
+/// Parses exactly one JSON document (anything but whitespace after it is an error),
+/// naming the field of a type error.
+pub fn from_json<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> std::result::Result<T, JsonError> {
+    let mut de = serde_json::Deserializer::from_slice(bytes);
+    let value = serde_path_to_error::deserialize(&mut de).map_err(|e| {
+        let path = e.path().to_string();
+        let field = (!(e.inner().is_syntax() || e.inner().is_eof() || path == ".")).then_some(path);
+        JsonError { field, message: e.into_inner().to_string() }
+    })?;
+    de.end().map_err(|e| JsonError { field: None, message: e.to_string() })?;
+    Ok(value)
 }

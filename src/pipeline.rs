@@ -269,9 +269,17 @@ pub fn validate_window(frames: &[Frame]) -> Result<()> {
     if frames.is_empty() {
         return Err(Error::invalid("frames", "the window has no frames"));
     }
+    let size = |f: &Frame| (f.image.width, f.image.height);
     for (i, f) in frames.iter().enumerate() {
         if f.image.is_empty() {
             return Err(Error::invalid(format!("frames[{i}].image"), "image is empty"));
+        }
+        if size(f) != size(&frames[0]) {
+            let ((w, h), (w0, h0)) = (size(f), size(&frames[0]));
+            return Err(Error::invalid(
+                format!("frames[{i}].image"),
+                format!("{w}x{h}, but frames[0] is {w0}x{h0}: the frames of a window share one size (a target's flow to a source pairs their pixels)"),
+            ));
         }
         f.intrinsics.validate_for_image(f.image.width, f.image.height, &format!("frames[{i}].intrinsics"))?;
         if let Some(j) = frames[..i].iter().position(|g| g.name == f.name) {

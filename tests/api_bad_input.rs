@@ -94,7 +94,16 @@ fn cases() -> Vec<Case> {
                 r["frames"][2]["image"] = json!({"data": BASE64.encode(vec![9u8; 40 * 30 * 3]), "format": "rgb8", "width": 40, "height": 30});
             }),
             400,
-            &["frames[2].intrinsics", "40x30", "48x36", "need their own intrinsics"],
+            &["frames[2].image", "40x30, but frames[0] is 48x36", "share one size"],
+        ),
+        json_case(
+            "frames of different sizes with their own intrinsics",
+            with(base(), |r| {
+                r["frames"][1]["image"] = json!({"data": BASE64.encode(vec![9u8; 40 * 30 * 3]), "format": "rgb8", "width": 40, "height": 30});
+                r["frames"][1]["intrinsics"] = json!({"fx": 30.0, "fy": 30.0, "cx": 19.5, "cy": 14.5});
+            }),
+            400,
+            &["frames[1].image", "40x30, but frames[0] is 48x36", "share one size"],
         ),
         json_case("missing intrinsics", with(base(), |r| { r["frames"][1].as_object_mut().unwrap().remove("intrinsics"); }), 400, &["frames[1].intrinsics", "missing"]),
         json_case("missing pose", with(base(), |r| { r["frames"][1].as_object_mut().unwrap().remove("c2w"); }), 400, &["frames[1].pose", "missing"]),
@@ -213,6 +222,19 @@ fn cases() -> Vec<Case> {
             says: &["body", "invalid JSON"],
         },
         Case {
+            name: "characters after the JSON document",
+            send: Send::Raw { content_type: "application/json", body: format!("{} {{}}", base()).into_bytes() },
+            want: 400,
+            grpc: None,
+            says: &["body", "invalid JSON: trailing characters"],
+        },
+        json_case(
+            "PNG16 depth scale below 1",
+            with(base(), |r| r["output"] = json!({"encoding": "png16", "depth_scale": 1e-30})),
+            400,
+            &["output.depth_scale", "must be a finite number >= 1"],
+        ),
+        Case {
             name: "wrong content type",
             send: Send::Raw { content_type: "text/plain", body: b"hello".to_vec() },
             want: 415,
@@ -240,9 +262,25 @@ fn cases() -> Vec<Case> {
             grpc: None,
             says: &["request", "missing multipart part 'request'"],
         },
+        Case {
+            name: "multipart part the request does not refer to",
+            send: Send::Multipart(vec![("request", base().to_string().into_bytes()), ("img9", valid_png.clone())]),
+            want: 400,
+            grpc: None,
+            says: &["body", "the multipart part 'img9' is not referred to by the request"],
+        },
+        Case {
+            name: "two multipart request parts",
+            send: Send::Multipart(vec![("request", base().to_string().into_bytes()), ("request", with(base(), |r| r["targets"] = json!([0])).to_string().into_bytes())]),
+            want: 400,
+            grpc: None,
+            says: &["body", "two multipart parts are named 'request'"],
+        },
         Case { name: "bad token", send: Send::Token(Some("wrong")), want: 401, grpc: None, says: &["wrong bearer token"] },
         Case { name: "missing token", send: Send::Token(None), want: 401, grpc: None, says: &["missing bearer token"] },
         Case { name: "format without target", send: Send::Query("?format=npy", base()), want: 400, grpc: None, says: &["query", "target and format go together"] },
+        Case { name: "map without a file format", send: Send::Query("?map=confidence", base()), want: 400, grpc: None, says: &["query", "map picks the file of ?target&format=png16|npy|float32"] },
+        Case { name: "colourised confidence", send: Send::Query("?target=1&format=viz&map=confidence", base()), want: 400, grpc: None, says: &["query", "viz is always the colourised depth"] },
         Case { name: "unknown file format", send: Send::Query("?target=1&format=tiff", base()), want: 400, grpc: None, says: &["query", "format"] },
         Case { name: "file of a frame that is not a target", send: Send::Query("?target=2&format=npy", with(base(), |r| r["targets"] = json!([0]))), want: 400, grpc: None, says: &["target", "frame 2 is not among the request's targets"] },
         // gRPC: the same validation, and what only protobuf can carry.
@@ -256,6 +294,7 @@ fn cases() -> Vec<Case> {
             bad,
             &["options.refine_options.rotation_prior_deg", "NaN"],
         ),
+        grpc_case("gRPC: NaN PNG16 depth scale", with_pb(base_pb(), |r| r.options.as_mut().unwrap().depth_scale = f32::NAN), bad, &["options.depth_scale", "got NaN"]),
         grpc_case("gRPC: NaN baseline threshold", with_pb(base_pb(), |r| r.options.as_mut().unwrap().min_baseline_m = Some(f64::NAN)), bad, &["options.min_baseline_m", "NaN"]),
         grpc_case("gRPC: pose of 15 numbers", with_pb(base_pb(), |r| { r.frames[2].pose.as_mut().unwrap().matrix.pop(); }), bad, &["frames[2].pose", "expected 16 numbers", "got 15"]),
         grpc_case("gRPC: missing pose", with_pb(base_pb(), |r| r.frames[0].pose = None), bad, &["frames[0].pose", "missing"]),

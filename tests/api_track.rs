@@ -163,3 +163,93 @@ async fn track_window_bytes_bound_and_bad_frames() {
     assert_eq!(n, 13);
     server.stop().await;
 }
+
+/// Limits that take the halved fixture's frames.
+fn halved_limits() -> flowdepth::api::Limits {
+    flowdepth::api::Limits { max_pixels: 320 * 240, max_request_bytes: 16 << 20, ..test_limits() }
+}
+
+/// Sends `messages` as one Track stream: the answers, then the status that ended it
+/// (`None` for a normal end).
+async fn track_all(server: &TestServer, messages: Vec<pb::TrackRequest>) -> (Vec<pb::TrackResponse>, Option<tonic::Status>) {
+    let mut grpc = server.grpc().await;
+    let mut responses = grpc.track(server.request(tokio_stream::iter(messages))).await.unwrap().into_inner();
+    let mut out = Vec::new();
+    loop {
+        match responses.message().await {
+            Ok(Some(r)) => out.push(r),
+            Ok(None) => return (out, None),
+            Err(status) => return (out, Some(status)),
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn track_options_are_checked_once_and_kept() {
+    let frames = fixture();
+    let server = start_with(None, halved_limits(), None, true).await;
+    let options = pb::Options { refine: Some(false), ..options_pb() };
+    let messages = |each: &dyn Fn(usize) -> Option<pb::Options>| -> Vec<pb::TrackRequest> {
+        frames[..6].iter().enumerate().map(|(i, f)| pb::TrackRequest { frame: Some(frame_pb(f)), options: each(i) }).collect()
+    };
+    // A bad option ends the stream at its first message: no frame is computed.
+    for (bad, says) in [
+        (pb::Options { sigma: Some(-1.0), ..options }, "options.sigma: must be a finite number > 0"),
+        (pb::Options { depth_scale: f32::NAN, output_encoding: pb::MapEncoding::Png16 as i32, ..options }, "options.depth_scale: must be a finite number >= 1"),
+        (pb::Options { fusion: pb::FusionMode::Onnx as i32, ..options }, "options.fusion: onnx fusion was asked for but no fusion model is loaded"),
+    ] {
+        let (answers, end) = track_all(&server, messages(&|i| (i == 0).then_some(bad))).await;
+        assert!(answers.is_empty(), "{says}: {} answers", answers.len());
+        let end = end.expect("the stream ends with an error");
+        assert_eq!(end.code(), tonic::Code::InvalidArgument, "{says}");
+        assert!(end.message().contains(says), "{}", end.message());
+    }
+    // The first message's options repeated in every message are fine.
+    let (answers, end) = track_all(&server, messages(&|_| Some(options))).await;
+    assert!(end.is_none(), "{end:?}");
+    assert_eq!(answers.len(), 6);
+    assert!(answers.iter().any(|r| matches!(r.outcome, Some(pb::track_response::Outcome::Result(_)))));
+    // Other options later in the stream are not silently ignored.
+    let classical_then_none = |i: usize| match i {
+        0 => Some(options),
+        3 => Some(pb::Options { fusion: pb::FusionMode::None as i32, ..options }),
+        _ => None,
+    };
+    let (answers, end) = track_all(&server, messages(&classical_then_none)).await;
+    assert_eq!(answers.len(), 3, "the frames before the change are answered");
+    let end = end.expect("the stream ends with an error");
+    assert_eq!(end.code(), tonic::Code::InvalidArgument);
+    assert!(end.message().contains("message 3 of the stream sets options that differ from the first message's"), "{}", end.message());
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_frame_of_another_size_starts_the_track_window_afresh() {
+    let frames = fixture();
+    let server = start_with(None, halved_limits(), None, true).await;
+    let options = pb::Options { refine: Some(false), ..options_pb() };
+    // Frame 6 is a 160 x 120 crop of its frame; the frames after it are 320 x 240 again.
+    let mut sent: Vec<Frame> = frames[..20].to_vec();
+    let crop = &mut sent[6];
+    let data = (0..120).flat_map(|r| crop.image.rows().nth(r).unwrap()[..160].to_vec()).collect();
+    crop.image = Grid::from_vec(160, 120, data).unwrap();
+    crop.intrinsics.cx = 79.5;
+    crop.intrinsics.cy = 59.5;
+    let messages = sent.iter().enumerate().map(|(i, f)| pb::TrackRequest { frame: Some(frame_pb(f)), options: (i == 0).then_some(options) }).collect();
+    let (answers, end) = track_all(&server, messages).await;
+    assert!(end.is_none(), "{end:?}");
+    assert_eq!(answers.len(), 20);
+    let depth = |r: &pb::TrackResponse| matches!(r.outcome, Some(pb::track_response::Outcome::Result(_)));
+    assert!(answers[..6].iter().any(depth), "depth before the crop");
+    for (i, r) in answers.iter().enumerate() {
+        if let Some(pb::track_response::Outcome::Skip(s)) = &r.outcome {
+            assert_eq!(s.reason, pb::SkipReason::NoSource as i32, "frame {i}: {}", s.message);
+        }
+    }
+    // The crop and the first frame after it each start the window afresh...
+    assert_eq!((answers[6].window_frames, answers[7].window_frames), (1, 1));
+    assert!(!depth(&answers[6]) && !depth(&answers[7]));
+    // ... and the frames after them pair with each other again.
+    assert!(answers[8..].iter().any(depth), "depth after the crop");
+    server.stop().await;
+}

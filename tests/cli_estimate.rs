@@ -169,8 +169,16 @@ fn bad_input_is_a_one_line_error_with_exit_code_2_and_no_outputs() {
         std::fs::write(dir.join("window.json"), b"{\"frames\": [").unwrap();
         *m = Value::Null;
     }, "window.json: invalid JSON");
+    assert_rejected(|dir, m| {
+        std::fs::write(dir.join("window.json"), format!("{m}\n{{\"frames\": []}}")).unwrap();
+        *m = Value::Null;
+    }, "window.json: invalid JSON: trailing characters at line 2 column 1");
     assert_rejected(|_, m| m["frames"][1]["image"] = json!("img/missing.png"), "img/missing.png: file not found");
     assert_rejected(|dir, _| std::fs::write(dir.join("img/source.png"), b"not a png").unwrap(), "img/source.png:");
+    assert_rejected(
+        |dir, _| write_png_rgb(dir.join("img/source.png"), &flowdepth::grid::Grid::filled(8, 6, [90u8; 3])).unwrap(),
+        "frames[1].image: 8x6, but frames[0] is",
+    );
     assert_rejected(|_, m| m["frames"][0]["intrinsics"]["fz"] = json!(1.0), "frames[0].intrinsics.fz: unknown field `fz`");
     assert_rejected(|_, m| m["frames"][0]["intrinsics"]["fx"] = json!(-5.0), "frames[0].intrinsics.fx: focal length must be positive");
     assert_rejected(|_, m| m["frames"][0]["intrinsics"]["fx"] = json!(0.6), "frames[0].intrinsics.fx: fx = 0.6 gives a 179.");

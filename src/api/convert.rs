@@ -119,13 +119,27 @@ pub struct FlowChoice {
     pub preset: Option<Preset>,
 }
 
-/// How the results are encoded.
+/// How the results are encoded (checked: build it with [`OutputSpec::new`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct OutputSpec {
     pub encoding: MapEncoding,
     /// PNG16 depth: stored value per metre.
     pub depth_scale: f32,
+    /// The request field the scale came from, blamed when a depth does not fit PNG16.
+    depth_scale_field: &'static str,
     pub viz: bool,
+}
+
+impl OutputSpec {
+    /// Checks the PNG16 depth scale (`field` names it): finite and at least 1, so that a
+    /// step is at most 1 m (below that every depth under a metre would be stored as one
+    /// step, and far depths too as the same few values).
+    pub fn new(encoding: MapEncoding, depth_scale: f32, field: &'static str, viz: bool) -> Result<OutputSpec> {
+        if !(depth_scale.is_finite() && depth_scale >= 1.0) {
+            return Err(Error::invalid(field, format!("must be a finite number >= 1 (stored values per metre), got {depth_scale}")));
+        }
+        Ok(OutputSpec { encoding, depth_scale, depth_scale_field: field, viz })
+    }
 }
 
 /// Default PNG16 depth scale (KITTI's 256 per metre: up to 255.99 m).
@@ -133,14 +147,8 @@ pub const DEFAULT_DEPTH_SCALE: f32 = 256.0;
 /// PNG16 confidence scale: 1.0 is stored as 65534.
 pub const CONFIDENCE_SCALE: f32 = 65534.0;
 
-impl Default for OutputSpec {
-    fn default() -> Self {
-        OutputSpec { encoding: MapEncoding::Float32, depth_scale: DEFAULT_DEPTH_SCALE, viz: false }
-    }
-}
-
 /// One estimate request, whichever transport it came by.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct EstimateInput {
     pub frames: Vec<FrameInput>,
     /// Intrinsics of the frames that give none.
@@ -290,26 +298,7 @@ pub fn prepare(input: EstimateInput, limits: &Limits) -> Result<Prepared> {
     if let Some(k) = &input.intrinsics {
         k.validate("intrinsics")?;
     }
-    let mut frames = Vec::with_capacity(n);
-    // The first frame that took the window's intrinsics: the others that do must match it.
-    let mut shared_size: Option<(usize, usize, usize)> = None;
-    for (i, f) in input.frames.iter().enumerate() {
-        let frame = decode_frame(i, f, input.intrinsics.as_ref(), limits)?;
-        if f.intrinsics.is_none() {
-            let (w, h) = (frame.image.width, frame.image.height);
-            match shared_size {
-                None => shared_size = Some((i, w, h)),
-                Some((j, w0, h0)) if (w, h) != (w0, h0) => {
-                    return Err(Error::invalid(
-                        format!("frames[{i}].intrinsics"),
-                        format!("missing: the frame is {w}x{h} but frames[{j}] is {w0}x{h0}, so the window's intrinsics cannot fit both; frames of different sizes need their own intrinsics"),
-                    ));
-                }
-                Some(_) => {}
-            }
-        }
-        frames.push(frame);
-    }
+    let frames = input.frames.iter().enumerate().map(|(i, f)| decode_frame(i, f, input.intrinsics.as_ref(), limits)).collect::<Result<Vec<_>>>()?;
     let targets = input
         .targets
         .map(|refs| {
@@ -355,11 +344,7 @@ pub fn prepare(input: EstimateInput, limits: &Limits) -> Result<Prepared> {
             return Err(Error::invalid(format!("flows[{k}]"), format!("a second flow for target {t} and source {s}")));
         }
     }
-    let out = input.output;
-    if !(out.depth_scale.is_finite() && out.depth_scale > 0.0) {
-        return Err(Error::invalid("options.depth_scale", format!("must be a finite number > 0, got {}", out.depth_scale)));
-    }
-    Ok(Prepared { frames, targets, external, supplied, options: input.options, flow: input.flow, output: out })
+    Ok(Prepared { frames, targets, external, supplied, options: input.options, flow: input.flow, output: input.output })
 }
 
 /// A map encoded for the response.
@@ -381,12 +366,12 @@ pub struct EncodedTarget {
     pub viz_png: Option<Vec<u8>>,
 }
 
-/// Encodes a map; `field` names the option to blame when PNG16 cannot hold it.
-pub fn encode_map(map: &ScalarMap, encoding: MapEncoding, scale: f32, field: &str) -> Result<EncodedMap> {
+/// Encodes a map, or says why PNG16 cannot hold it at `scale`.
+fn encode_map(map: &ScalarMap, encoding: MapEncoding, scale: f32) -> std::result::Result<EncodedMap, String> {
     let (data, scale) = match encoding {
         MapEncoding::Float32 => (map.data.iter().flat_map(|v| v.to_le_bytes()).collect(), None),
         MapEncoding::Npy => (npy::encode_npy_map(map), None),
-        MapEncoding::Png16 => (depth::encode_depth_png16(map, scale).map_err(|m| Error::invalid(field, format!("cannot encode as PNG16: {m}")))?, Some(scale)),
+        MapEncoding::Png16 => (depth::encode_depth_png16(map, scale).map_err(|m| format!("cannot encode as PNG16: {m}"))?, Some(scale)),
     };
     Ok(EncodedMap { encoding, width: map.width, height: map.height, scale, data })
 }
@@ -397,8 +382,9 @@ pub fn encode_results(results: &[TargetResult], output: &OutputSpec) -> Result<V
         .iter()
         .map(|r| {
             Ok(EncodedTarget {
-                depth: encode_map(&r.depth, output.encoding, output.depth_scale, "options.depth_scale")?,
-                confidence: encode_map(&r.confidence, output.encoding, CONFIDENCE_SCALE, "options.output_encoding")?,
+                depth: encode_map(&r.depth, output.encoding, output.depth_scale).map_err(|m| Error::invalid(output.depth_scale_field, m))?,
+                // Confidences lie in [0, 1], which PNG16 holds at this scale.
+                confidence: encode_map(&r.confidence, output.encoding, CONFIDENCE_SCALE).map_err(|m| Error::Internal(format!("confidence: {m}")))?,
                 viz_png: if output.viz {
                     Some(img::encode_png_rgb(&viz::depth_to_rgb(&r.depth, None)).map_err(|m| Error::Internal(format!("viz PNG: {m}")))?)
                 } else {

@@ -145,11 +145,8 @@ pub fn options(o: Option<pb::Options>) -> Result<(Options, FlowChoice, OutputSpe
             pb::FlowPreset::Accurate => Some(Preset::Accurate),
         },
     };
-    let output = OutputSpec {
-        encoding: map_encoding("options.output_encoding", o.output_encoding)?,
-        depth_scale: if o.depth_scale == 0.0 { DEFAULT_DEPTH_SCALE } else { o.depth_scale },
-        viz: o.include_viz,
-    };
+    let depth_scale = if o.depth_scale == 0.0 { DEFAULT_DEPTH_SCALE } else { o.depth_scale };
+    let output = OutputSpec::new(map_encoding("options.output_encoding", o.output_encoding)?, depth_scale, "options.depth_scale", o.include_viz)?;
     Ok((options, flow, output))
 }
 
@@ -365,7 +362,8 @@ impl pb::depth_service_server::DepthService for GrpcApi {
         tokio::spawn(async move {
             let _in_flight = state.in_flight();
             let limits = *state.inference.limits();
-            let mut window: Option<Arc<Mutex<TrackWindow>>> = None;
+            // The stream's window and the options of its first message.
+            let mut window: Option<(Arc<Mutex<TrackWindow>>, pb::Options)> = None;
             let mut held = (0usize, 0usize);
             let mut sequence = 0u64;
             let mut code = tonic::Code::Ok;
@@ -378,21 +376,31 @@ impl pb::depth_service_server::DepthService for GrpcApi {
                         break;
                     }
                 };
-                let w = match &window {
-                    Some(w) => w.clone(),
-                    None => match options(message.options) {
-                        Ok((options, flow, output)) => {
-                            let w = Arc::new(Mutex::new(TrackWindow::new(&limits, options, flow, output)));
-                            window = Some(w.clone());
-                            w
-                        }
-                        Err(e) => {
-                            let status = to_status(&e);
-                            code = status.code();
-                            let _ = tx.send(Err(status)).await;
-                            break;
-                        }
+                let opened = match &window {
+                    Some((w, first)) => match &message.options {
+                        Some(o) if o != first => Err(Error::invalid(
+                            "options",
+                            format!("message {sequence} of the stream sets options that differ from the first message's; a stream keeps its first options (open another stream for others)"),
+                        )),
+                        _ => Ok(w.clone()),
                     },
+                    None => {
+                        let first = message.options.unwrap_or_default();
+                        options(message.options).and_then(|(options, flow, output)| TrackWindow::new(state.inference.engine(), options, flow, output)).map(|w| {
+                            let w = Arc::new(Mutex::new(w));
+                            window = Some((w.clone(), first));
+                            w
+                        })
+                    }
+                };
+                let w = match opened {
+                    Ok(w) => w,
+                    Err(e) => {
+                        let status = to_status(&e);
+                        code = status.code();
+                        let _ = tx.send(Err(status)).await;
+                        break;
+                    }
                 };
                 let seq = sequence;
                 sequence += 1;

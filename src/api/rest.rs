@@ -3,7 +3,7 @@
 //! `/healthz`, `/readyz`, `/metrics`, and the OpenAPI document (`/openapi.json`, generated
 //! from these types by utoipa) with Swagger UI at `/docs`.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -251,7 +251,7 @@ pub struct OutputJson {
     /// Encoding of depth and confidence in the JSON (default float32).
     #[serde(default)]
     pub encoding: MapEncoding,
-    /// png16: stored value per metre of depth (default 256); confidences use 65534.
+    /// png16: stored value per metre of depth, at least 1 (default 256); confidences use 65534.
     #[serde(default)]
     pub depth_scale: Option<f32>,
     /// Also return a colourised depth PNG per target.
@@ -280,7 +280,7 @@ pub struct EstimateQuery {
     /// `png16` (16-bit PNG, `X-Flowdepth-Scale` header), `npy`, `float32` (raw
     /// little-endian, `X-Flowdepth-Width`/`-Height` headers) or `viz` (colourised PNG).
     pub format: Option<FileFormat>,
-    /// `depth` (default) or `confidence`.
+    /// With png16, npy or float32: `depth` (default) or `confidence`.
     pub map: Option<WhichMap>,
 }
 
@@ -442,8 +442,26 @@ fn pose_rows(rows: &[Vec<f64>], field: &str) -> Result<Vec<f64>> {
     Ok(rows.iter().flatten().copied().collect())
 }
 
-/// A parsed JSON request as the neutral input; `parts` resolve `"part"` references.
+/// The first (by name) multipart part that no `"part"` of the request refers to.
+fn unreferenced_part<'a>(r: &EstimateRequestJson, parts: &'a HashMap<String, Bytes>) -> Option<&'a str> {
+    let proposals = r.proposals.iter().flat_map(|p| std::iter::once(&p.depth.part).chain(p.confidence.as_ref().map(|c| &c.part)));
+    let referenced: HashSet<&str> = r
+        .frames
+        .iter()
+        .map(|f| &f.image.part)
+        .chain(proposals)
+        .chain(r.flows.iter().map(|f| &f.flow.part))
+        .filter_map(|p| p.as_deref())
+        .collect();
+    parts.keys().map(String::as_str).filter(|k| !referenced.contains(k)).min()
+}
+
+/// A parsed JSON request as the neutral input; `parts` resolve `"part"` references, and
+/// each of them must be referred to (a part the request does not name would be lost).
 pub fn estimate_input(r: EstimateRequestJson, parts: &HashMap<String, Bytes>) -> Result<EstimateInput> {
+    if let Some(name) = unreferenced_part(&r, parts) {
+        return Err(Error::invalid("body", format!("the multipart part '{name}' is not referred to by the request (no image, map or flow has \"part\": \"{name}\")")));
+    }
     let frames = r
         .frames
         .iter()
@@ -519,7 +537,7 @@ pub fn estimate_input(r: EstimateRequestJson, parts: &HashMap<String, Bytes>) ->
             FlowPresetJson::Accurate => Preset::Accurate,
         }),
     };
-    let output = OutputSpec { encoding: r.output.encoding, depth_scale: r.output.depth_scale.unwrap_or(DEFAULT_DEPTH_SCALE), viz: r.output.viz };
+    let output = OutputSpec::new(r.output.encoding, r.output.depth_scale.unwrap_or(DEFAULT_DEPTH_SCALE), "output.depth_scale", r.output.viz)?;
     Ok(EstimateInput {
         frames,
         intrinsics: r.intrinsics.map(Intrinsics::from),
@@ -535,9 +553,9 @@ pub fn estimate_input(r: EstimateRequestJson, parts: &HashMap<String, Bytes>) ->
 /// Parses the JSON request, naming the field of a type error
 /// (`frames[2].intrinsics.fx: invalid type ...`).
 pub fn parse_json(bytes: &[u8]) -> Result<EstimateRequestJson> {
-    serde_path_to_error::deserialize(&mut serde_json::Deserializer::from_slice(bytes)).map_err(|e| match crate::manifest::json_error_field(&e) {
-        Some(field) => Error::invalid(field, e.inner().to_string()),
-        None => Error::invalid("body", format!("invalid JSON: {}", e.inner())),
+    crate::manifest::from_json(bytes).map_err(|e| match e.field {
+        Some(field) => Error::invalid(field, e.message),
+        None => Error::invalid("body", e.to_string()),
     })
 }
 
@@ -640,9 +658,8 @@ async fn read_body(request: Request, limit: usize) -> Result<RestBody> {
                 return Err(Error::invalid("body", "a multipart part has no name"));
             };
             let data = field.bytes().await.map_err(|e| body_error(e.status(), format!("bad multipart part '{name}': {}", e.body_text()), limit))?;
-            if name == "request" {
-                json = Some(data);
-            } else if parts.insert(name.clone(), data).is_some() {
+            let repeated = if name == "request" { json.replace(data).is_some() } else { parts.insert(name.clone(), data).is_some() };
+            if repeated {
                 return Err(Error::invalid("body", format!("two multipart parts are named '{name}'")));
             }
         }
@@ -688,6 +705,9 @@ async fn estimate(State(state): State<Arc<AppState>>, query: std::result::Result
         let Query(query) = query.map_err(|e| Error::invalid("query", e.body_text()))?;
         if query.format.is_some() != query.target.is_some() {
             return Err(Error::invalid("query", "target and format go together (?target=<frame index>&format=png16|npy|float32|viz)"));
+        }
+        if query.map.is_some() && matches!(query.format, None | Some(FileFormat::Viz)) {
+            return Err(Error::invalid("query", "map picks the file of ?target&format=png16|npy|float32 (viz is always the colourised depth)"));
         }
         let limits = *state.inference.limits();
         let body = read_body(request, limits.max_request_bytes).await?;

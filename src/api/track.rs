@@ -6,7 +6,6 @@
 
 use std::collections::VecDeque;
 
-use super::Limits;
 use super::convert::{EncodedTarget, FlowChoice, FrameInput, OutputSpec, decode_frame, encode_results};
 use super::metrics::Metrics;
 use super::service::Engine;
@@ -68,16 +67,21 @@ fn frame_bytes(f: &Frame) -> usize {
 }
 
 impl TrackWindow {
-    pub fn new(limits: &Limits, options: Options, flow: FlowChoice, output: OutputSpec) -> TrackWindow {
-        TrackWindow {
+    /// The window of a stream with these settings, which are checked here: a bad option
+    /// ends the stream at its first message instead of failing each of its frames.
+    pub fn new(engine: &Engine, options: Options, flow: FlowChoice, output: OutputSpec) -> Result<TrackWindow> {
+        options.validate()?;
+        engine.flow_for(&flow)?;
+        engine.fusions.get(options.fusion)?;
+        Ok(TrackWindow {
             frames: VecDeque::new(),
             bytes: 0,
-            max_frames: limits.track_window_frames.max(2),
-            max_bytes: limits.track_window_bytes,
+            max_frames: engine.limits.track_window_frames.max(2),
+            max_bytes: engine.limits.track_window_bytes,
             options,
             flow,
             output,
-        }
+        })
     }
 
     fn step(&self, outcome: TrackOutcome) -> TrackStep {
@@ -108,6 +112,12 @@ impl TrackWindow {
         metrics.observe_stage("decode", started.elapsed());
         if let Some(held) = self.frames.iter().find(|f| f.name == frame.name) {
             return Ok(self.skip(SkipKind::InvalidFrame, format!("frames[{sequence}].name: '{}' is already in the window", held.name)));
+        }
+        // A frame of another size cannot pair with the window's frames: it starts the
+        // window afresh.
+        if self.frames.front().is_some_and(|f| (f.image.width, f.image.height) != (frame.image.width, frame.image.height)) {
+            self.frames.clear();
+            self.bytes = 0;
         }
         let size = frame_bytes(&frame);
         if size > self.max_bytes {

@@ -197,15 +197,9 @@ impl OnnxFlowConfig {
     pub fn read(path: &Path) -> Result<Self> {
         let bytes = std::fs::read(path)
             .map_err(|e| Error::file(path, format!("cannot read the model's sidecar config: {e}")))?;
-        let mut de = serde_json::Deserializer::from_slice(&bytes);
-        let config: OnnxFlowConfig = serde_path_to_error::deserialize(&mut de).map_err(|e| {
-            let at = e.path().to_string();
-            let inner = e.into_inner();
-            if at == "." || at.is_empty() {
-                Error::file(path, format!("bad sidecar config: {inner}"))
-            } else {
-                Error::file(path, format!("bad sidecar config: {at}: {inner}"))
-            }
+        let config: OnnxFlowConfig = crate::manifest::from_json(&bytes).map_err(|e| match e.field {
+            Some(field) => Error::file(path, format!("bad sidecar config: {field}: {}", e.message)),
+            None => Error::file(path, format!("bad sidecar config: {}", e.message)),
         })?;
         config.validate().map_err(|(field, msg)| Error::file(path, format!("bad sidecar config: {field}: {msg}")))?;
         Ok(config)
