@@ -345,6 +345,13 @@ pub fn estimate(request: &Request, flows: &dyn FlowProvider, fusions: &Fusions) 
     let mut plan = plan(request.frames, &centres, request.targets, request.options)?;
     for (&target, proposals) in request.external {
         check_external(request.frames, target, proposals)?;
+        if !plan.iter().any(|(t, _)| *t == target) {
+            let targets: Vec<String> = plan.iter().map(|(t, _)| format!("'{}'", request.frames[*t].name)).collect();
+            return Err(Error::invalid(
+                format!("frames[{target}].proposals"),
+                format!("frame '{}' is not a target of this request (the targets: {}), so its external proposals would not be used", request.frames[target].name, targets.join(", ")),
+            ));
+        }
     }
     // Every target's slots are checked before any flow is computed; extra sources give
     // way to external proposals.

@@ -177,6 +177,18 @@ fn cases() -> Vec<Case> {
         json_case("flow of the wrong size", with(base(), |r| {
             r["flows"] = json!([{"target": 2, "source": 0, "flow": {"data": BASE64.encode(encode_npy_flow(&Grid::filled(10, 10, [0.0f32; 2]))), "encoding": "npy"}}]);
         }), 400, &["flows[0].flow", "flow is 10x10 but frame '002' is 48x36"]),
+        json_case("proposal for a frame that is not a target", with(base(), |r| {
+            r["targets"] = json!([2]);
+            r["proposals"] = json!([{"target": 0, "depth": {"data": f32_b64(&vec![2.0; w * h]), "width": w, "height": h}}]);
+        }), 400, &["frames[0].proposals", "frame '000' is not a target of this request (the targets: '002')"]),
+        json_case("flow from a frame that is not a target", with(base(), |r| {
+            r["targets"] = json!([2]);
+            r["flows"] = json!([{"target": 0, "source": 1, "flow": {"data": f32_b64(&vec![0.0; w * h * 2]), "width": w, "height": h}}]);
+        }), 400, &["flows", "the flow '000' -> '001' would not be used: '000' is not a target of this request"]),
+        json_case("flow to a frame that is not a source", with(base(), |r| {
+            r["targets"] = json!([2]);
+            r["flows"] = json!([{"target": 2, "source": 1, "flow": {"data": f32_b64(&vec![0.0; w * h * 2]), "width": w, "height": h}}]);
+        }), 400, &["flows", "the flow '002' -> '001' would not be used: the sources of target '002' are '000'"]),
         json_case("flow with NaN", with(base(), |r| {
             r["targets"] = json!([2]);
             let mut flow = vec![0.0f32; w * h * 2];

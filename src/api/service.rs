@@ -74,7 +74,7 @@ impl Engine {
     /// asked-for flow for the other pairs.
     pub fn estimate(&self, prepared: &mut Prepared, deadline: Instant) -> Result<Vec<TargetResult>> {
         let estimator = self.flow_for(&prepared.flow)?;
-        let flows = SuppliedFlows { flows: std::mem::take(&mut prepared.supplied), fallback: estimator };
+        let flows = SuppliedFlows::new(std::mem::take(&mut prepared.supplied), estimator);
         let request = Request {
             frames: &prepared.frames,
             targets: prepared.targets.as_deref(),
@@ -82,7 +82,20 @@ impl Engine {
             external: &prepared.external,
             deadline: Some(deadline),
         };
-        pipeline::estimate(&request, &flows, &self.fusions)
+        let results = pipeline::estimate(&request, &flows, &self.fusions)?;
+        // A flow the client sent for a pair the pipeline did not compute would be lost.
+        if let Some(&(t, s)) = flows.unused().first() {
+            let name = |i: usize| &prepared.frames[i].name;
+            let why = match results.iter().find(|r| r.index == t) {
+                None => format!("'{}' is not a target of this request", name(t)),
+                Some(r) => {
+                    let sources: Vec<String> = r.sources.iter().map(|s| format!("'{}'", name(s.index))).collect();
+                    format!("the sources of target '{}' are {}", name(t), sources.join(", "))
+                }
+            };
+            return Err(Error::invalid("flows", format!("the flow '{}' -> '{}' would not be used: {why}", name(t), name(s))));
+        }
+        Ok(results)
     }
 
     /// One small estimate through the loaded flow and fusion: a 64 x 48 synthetic room,

@@ -4,8 +4,9 @@
 //! a request and held in memory ([`SuppliedFlows`], the REST and gRPC front ends), with
 //! the pairs the client left out computed by a fallback provider.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
+use std::sync::Mutex;
 
 use super::{FlowProvider, PosePrior};
 use crate::error::{Error, Result};
@@ -39,12 +40,27 @@ impl FlowProvider for FlowDir {
 /// Client-supplied flows in memory, by (target, source) frame index; pairs without one
 /// go to `fallback` (the server's estimator).
 pub struct SuppliedFlows<'a> {
-    pub flows: BTreeMap<(usize, usize), FlowField>,
-    pub fallback: &'a dyn FlowProvider,
+    flows: BTreeMap<(usize, usize), FlowField>,
+    fallback: &'a dyn FlowProvider,
+    /// Every pair asked for so far.
+    asked: Mutex<BTreeSet<(usize, usize)>>,
+}
+
+impl<'a> SuppliedFlows<'a> {
+    pub fn new(flows: BTreeMap<(usize, usize), FlowField>, fallback: &'a dyn FlowProvider) -> Self {
+        SuppliedFlows { flows, fallback, asked: Mutex::default() }
+    }
+
+    /// The supplied pairs that were never asked for, in order.
+    pub fn unused(&self) -> Vec<(usize, usize)> {
+        let asked = self.asked.lock().unwrap_or_else(|p| p.into_inner());
+        self.flows.keys().filter(|pair| !asked.contains(pair)).copied().collect()
+    }
 }
 
 impl FlowProvider for SuppliedFlows<'_> {
     fn flow(&self, frames: &[Frame], target: usize, source: usize, prior: &PosePrior) -> Result<FlowField> {
+        self.asked.lock().unwrap_or_else(|p| p.into_inner()).insert((target, source));
         match self.flows.get(&(target, source)) {
             Some(flow) => Ok(flow.clone()),
             None => self.fallback.flow(frames, target, source, prior),
