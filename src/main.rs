@@ -27,7 +27,7 @@ use flowdepth::pipeline::{DEFAULT_POSE_SMOOTHING, DEFAULT_SCALE_SOURCES, ScaleFr
 #[command(name = "flowdepth", version, about = "Dense metric video depth from flow-to-depth proposals")]
 struct Cli {
     /// Worker threads for the per-pixel stages (default: all cores).
-    #[arg(long, global = true, env = "FLOWDEPTH_THREADS")]
+    #[arg(long, global = true, env = "FLOWDEPTH_THREADS", value_parser = flowdepth::api::config::at_least(1usize))]
     threads: Option<usize>,
     #[command(subcommand)]
     command: Command,

@@ -322,4 +322,10 @@ fn every_serve_flag_is_also_an_env_var() {
     assert_eq!((limits.queue, limits.max_frames), (3, 5));
     let cli = Cli::try_parse_from(["serve", "--queue", "4"]).unwrap();
     assert_eq!(cli.serve.limits().queue, 4, "a flag beats the env var");
+    // Limits that would leave a server ready but unable to answer are refused at start.
+    for (flag, value, says) in [("--workers", "0", "must be at least 1"), ("--max-frames", "1", "must be at least 2"), ("--deadline-ms", "0", "must be at least 1"), ("--track-window-frames", "1", "must be at least 2")] {
+        let e = Cli::try_parse_from(["serve", flag, value]).err().unwrap_or_else(|| panic!("{flag} {value} is accepted")).to_string();
+        assert!(e.contains(flag) && e.contains(says), "{e}");
+    }
+    assert!(Cli::try_parse_from(["serve", "--queue", "0"]).is_ok(), "no waiting room: only a free worker takes a request");
 }

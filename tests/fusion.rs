@@ -488,11 +488,11 @@ fn fusion_model_errors_are_clear_at_start_up() {
     let tmp = tempfile::tempdir().unwrap();
     let missing = tmp.path().join("fusion.onnx");
     let e = OnnxFusion::load(&missing, &OnnxFusionOptions::default()).unwrap_err().to_string();
-    assert!(e.contains("fusion.json") && e.contains("needs this sidecar"), "{e}");
-    std::fs::copy(test_model("fusion_slot0").with_extension("json"), tmp.path().join("fusion.json")).unwrap();
-    let e = OnnxFusion::load(&missing, &OnnxFusionOptions::default()).unwrap_err().to_string();
     assert!(e.contains("fusion.onnx: fusion model not found"), "{e}");
     std::fs::write(&missing, b"not an onnx model at all").unwrap();
+    let e = OnnxFusion::load(&missing, &OnnxFusionOptions::default()).unwrap_err().to_string();
+    assert!(e.contains("fusion.json") && e.contains("needs this sidecar"), "{e}");
+    std::fs::copy(test_model("fusion_slot0").with_extension("json"), tmp.path().join("fusion.json")).unwrap();
     let e = OnnxFusion::load(&missing, &OnnxFusionOptions::default()).unwrap_err().to_string();
     assert!(e.contains("ONNX Runtime cannot open this fusion model"), "{e}");
     let e = OnnxFusion::load(&test_model("fusion_wrong"), &OnnxFusionOptions::default()).unwrap_err().to_string();

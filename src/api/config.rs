@@ -116,6 +116,20 @@ impl FlowArgs {
     }
 }
 
+/// A flag's parser for a number of at least `min` (`--workers 0` would start a server that
+/// is ready and never answers).
+pub fn at_least<T>(min: T) -> impl Fn(&str) -> Result<T, String> + Clone + Send + Sync + 'static
+where
+    T: std::str::FromStr + PartialOrd + std::fmt::Display + Copy + Send + Sync + 'static,
+    T::Err: std::fmt::Display,
+{
+    move |s| match s.parse::<T>() {
+        Ok(n) if n >= min => Ok(n),
+        Ok(_) => Err(format!("must be at least {min}")),
+        Err(e) => Err(e.to_string()),
+    }
+}
+
 /// Parses a core enum by its serde name (`none`, `outdoor`, ...).
 pub fn parse_enum<T: serde::de::DeserializeOwned>(s: &str) -> Result<T, String> {
     serde_json::from_value(serde_json::Value::String(s.into())).map_err(|e| e.to_string())

@@ -30,7 +30,7 @@ use clap::{Args, ValueEnum};
 
 pub use server::{Server, serve};
 
-use self::config::{FlowArgs, FusionArgs};
+use self::config::{FlowArgs, FusionArgs, at_least};
 
 /// The generated protobuf types and tonic service of `proto/flowdepth/v1/flowdepth.proto`.
 pub mod pb {
@@ -52,32 +52,32 @@ pub struct ServeArgs {
     #[arg(long, env = "FLOWDEPTH_GRPC_LISTEN")]
     pub grpc_listen: Option<SocketAddr>,
     /// Inference worker threads: requests computed at once.
-    #[arg(long, env = "FLOWDEPTH_WORKERS", default_value_t = 2)]
+    #[arg(long, env = "FLOWDEPTH_WORKERS", value_parser = at_least(1usize), default_value_t = 2)]
     pub workers: usize,
     /// Requests waiting for a worker; beyond, HTTP 429 / RESOURCE_EXHAUSTED with Retry-After.
     #[arg(long, env = "FLOWDEPTH_QUEUE", default_value_t = 8)]
     pub queue: usize,
     /// Per-request deadline in milliseconds (504 / DEADLINE_EXCEEDED); a shorter gRPC
     /// client deadline (grpc-timeout) wins.
-    #[arg(long, env = "FLOWDEPTH_DEADLINE_MS", default_value_t = 60_000)]
+    #[arg(long, env = "FLOWDEPTH_DEADLINE_MS", value_parser = at_least(1u64), default_value_t = 60_000)]
     pub deadline_ms: u64,
     /// Largest request: REST body and gRPC message, bytes.
-    #[arg(long, env = "FLOWDEPTH_MAX_REQUEST_BYTES", default_value_t = 64 << 20)]
+    #[arg(long, env = "FLOWDEPTH_MAX_REQUEST_BYTES", value_parser = at_least(1usize), default_value_t = 64 << 20)]
     pub max_request_bytes: usize,
-    /// Most frames in one window.
-    #[arg(long, env = "FLOWDEPTH_MAX_FRAMES", default_value_t = 16)]
+    /// Most frames in one window (at least 2: a target and a source).
+    #[arg(long, env = "FLOWDEPTH_MAX_FRAMES", value_parser = at_least(2usize), default_value_t = 16)]
     pub max_frames: usize,
     /// Most pixels (width x height) of one frame.
-    #[arg(long, env = "FLOWDEPTH_MAX_PIXELS", default_value_t = 1 << 22)]
+    #[arg(long, env = "FLOWDEPTH_MAX_PIXELS", value_parser = at_least(1usize), default_value_t = 1 << 22)]
     pub max_pixels: usize,
     /// Most targets in one request.
-    #[arg(long, env = "FLOWDEPTH_MAX_TARGETS", default_value_t = 16)]
+    #[arg(long, env = "FLOWDEPTH_MAX_TARGETS", value_parser = at_least(1usize), default_value_t = 16)]
     pub max_targets: usize,
-    /// Track: most frames held in a stream's sliding window.
-    #[arg(long, env = "FLOWDEPTH_TRACK_WINDOW_FRAMES", default_value_t = 8)]
+    /// Track: most frames held in a stream's sliding window (at least 2).
+    #[arg(long, env = "FLOWDEPTH_TRACK_WINDOW_FRAMES", value_parser = at_least(2usize), default_value_t = 8)]
     pub track_window_frames: usize,
     /// Track: most decoded image bytes (width x height x 3 per frame) held per stream.
-    #[arg(long, env = "FLOWDEPTH_TRACK_WINDOW_BYTES", default_value_t = 64 << 20)]
+    #[arg(long, env = "FLOWDEPTH_TRACK_WINDOW_BYTES", value_parser = at_least(1usize), default_value_t = 64 << 20)]
     pub track_window_bytes: usize,
     /// Require `Authorization: Bearer TOKEN` (gRPC metadata `authorization`) on the API;
     /// health, readiness, metrics and docs stay open.

@@ -123,6 +123,10 @@ impl OnnxFusion {
     /// Loads `model` and its sidecar `<model>.json`, checks them against each other and
     /// opens the sessions.
     pub fn load(model: &Path, options: &OnnxFusionOptions) -> Result<Self> {
+        // A wrong model path is named as such, not as a missing sidecar.
+        if !model.is_file() {
+            return Err(Error::file(model, "fusion model not found"));
+        }
         let sidecar = model.with_extension("json");
         let text = std::fs::read_to_string(&sidecar).map_err(|e| match e.kind() {
             std::io::ErrorKind::NotFound => Error::file(&sidecar, format!("the fusion model {} needs this sidecar config", model.display())),
