@@ -5,7 +5,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 use flowdepth::api::ServeArgs;
-use flowdepth::api::config::{FlowArgs, FusionArgs};
+use flowdepth::api::config::{FlowArgs, FusionArgs, at_least};
 use flowdepth::error::Error;
 use flowdepth::flow::{FlowEstimator, FlowProvider};
 use flowdepth::io::image::{read_image, write_png_rgb};
@@ -27,7 +27,7 @@ use flowdepth::pipeline::{DEFAULT_POSE_SMOOTHING, DEFAULT_SCALE_SOURCES, ScaleFr
 #[command(name = "flowdepth", version, about = "Dense metric video depth from flow-to-depth proposals")]
 struct Cli {
     /// Worker threads for the per-pixel stages (default: all cores).
-    #[arg(long, global = true, env = "FLOWDEPTH_THREADS", value_parser = flowdepth::api::config::at_least(1usize))]
+    #[arg(long, global = true, env = "FLOWDEPTH_THREADS", value_parser = at_least(1usize))]
     threads: Option<usize>,
     #[command(subcommand)]
     command: Command,
@@ -122,7 +122,7 @@ enum BenchCommand {
     /// The flow-to-depth layer and one pose refinement at 376 x 1241.
     Geometry {
         /// Repetitions per stage (the table reports the median).
-        #[arg(long, default_value_t = 25)]
+        #[arg(long, value_parser = at_least(1usize), default_value_t = 25)]
         runs: usize,
     },
     /// The built-in flow presets against OpenCV DIS on real pairs (EPE, Fl-all, time).
@@ -131,7 +131,7 @@ enum BenchCommand {
         #[arg(long, env = "FLOWDEPTH_DATA", default_value = "../shared/data")]
         data: PathBuf,
         /// Timed runs per method (the table reports the median).
-        #[arg(long, default_value_t = 10)]
+        #[arg(long, value_parser = at_least(1usize), default_value_t = 10)]
         runs: usize,
     },
     /// Flow-to-depth proposals from the built-in flow on real stereo pairs, KITTI pose
@@ -161,7 +161,7 @@ enum BenchCommand {
         #[arg(long, env = "FLOWDEPTH_DATA", default_value = "../shared/data")]
         data: PathBuf,
         /// Every STEP-th frame is a target.
-        #[arg(long, default_value_t = 2)]
+        #[arg(long, value_parser = at_least(1usize), default_value_t = 2)]
         step: usize,
         /// Sources per side (the pipeline option `sources_per_side`).
         #[arg(long, default_value_t = 1)]
@@ -194,7 +194,7 @@ enum BenchCommand {
     Load(bench::load::LoadArgs),
     /// End-to-end latency of one target with 2 sources at 376x1241 and 640x480.
     Pipeline {
-        #[arg(long, default_value_t = 15)]
+        #[arg(long, value_parser = at_least(1usize), default_value_t = 15)]
         runs: usize,
         #[command(flatten)]
         fusion: FusionArgs,

@@ -224,3 +224,17 @@ fn flow_command_writes_the_flow_and_its_picture() {
     assert_eq!(run.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&run.stderr).contains("missing.png: file not found"));
 }
+
+#[test]
+fn counts_below_their_minimum_are_refused_before_any_work() {
+    for args in [
+        &["--threads", "0", "estimate", "--window", "w.json", "--out", "o"][..],
+        &["bench", "pipeline", "--runs", "0"],
+        &["bench", "geometry", "--runs", "0"],
+    ] {
+        let run = flowdepth(args);
+        let stderr = String::from_utf8_lossy(&run.stderr);
+        assert_eq!(run.status.code(), Some(2), "{args:?}: {stderr}");
+        assert!(stderr.contains("invalid value '0'") && stderr.contains("must be at least 1"), "{args:?}: {stderr}");
+    }
+}

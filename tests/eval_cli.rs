@@ -374,4 +374,8 @@ fn bad_input_is_a_clear_error() {
     let e = flowdepth().args(["eval", "--format", "icl_nuim", "--rotation-prior-deg", "0", "--root"]).arg(icl_root()).arg("--out").arg(&out).output().unwrap();
     assert_eq!(e.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&e.stderr).contains("rotation_prior_deg: must be between 0.001 and 180 degrees, got 0"), "{}", String::from_utf8_lossy(&e.stderr));
+    // A bad depth cap is the arguments' fault, said once, not a failure of every frame.
+    let e = flowdepth().args(["eval", "--format", "icl_nuim", "--frames", "0..3", "--max-depth=0", "--progress", "none", "--root"]).arg(icl_root()).arg("--out").arg(&out).output().unwrap();
+    assert_eq!(e.status.code(), Some(2), "{}", String::from_utf8_lossy(&e.stderr));
+    assert!(String::from_utf8_lossy(&e.stderr).contains("max_depth: must be finite and above min_depth 0.001, got 0"), "{}", String::from_utf8_lossy(&e.stderr));
 }

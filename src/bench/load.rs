@@ -44,10 +44,10 @@ pub struct LoadArgs {
     #[arg(long, default_value = "both")]
     pub protocol: Protocol,
     /// Concurrent clients in all.
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, value_parser = crate::api::config::at_least(1usize), default_value_t = 8)]
     pub concurrency: usize,
     /// How long to drive the server, seconds.
-    #[arg(long, default_value_t = 60)]
+    #[arg(long, value_parser = crate::api::config::at_least(1u64), default_value_t = 60)]
     pub duration_s: u64,
     /// The first seconds, left out of the RSS-flatness figure.
     #[arg(long, default_value_t = 10)]

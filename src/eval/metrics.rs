@@ -73,7 +73,7 @@ impl EvalSettings {
         EvalSettings { min_depth: MIN_DEPTH, max_depth: 10.0, crop: Crop::None, median_scaling: false }
     }
 
-    fn validate(&self) -> Result<()> {
+    pub fn validate(&self) -> Result<()> {
         if !(self.min_depth > 0.0 && self.min_depth.is_finite()) {
             return Err(Error::invalid("min_depth", format!("must be a positive number, got {}", self.min_depth)));
         }

@@ -560,6 +560,8 @@ pub fn run(config: &EvalConfig, flows: &dyn FlowProvider, fusions: &Fusions) -> 
     let config = &EvalConfig { options, ..config.clone() };
     let cap = dataset.sequences.iter().map(|(_, s)| s.max_depth_m).fold(f64::INFINITY, f64::min);
     let settings = settings_for(config, cap);
+    // A bad --max-depth fails here, once, rather than every frame.
+    settings.validate()?;
     let record = ConfigRecord {
         format: config.format,
         root: std::path::absolute(&config.root).unwrap_or_else(|_| config.root.clone()).to_string_lossy().into_owned(),
