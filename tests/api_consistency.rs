@@ -111,10 +111,28 @@ async fn cli_rest_and_grpc_give_bit_identical_depth() {
     let png16 = server.post(&format!("/v1/estimate?target={first}&format=png16")).json(&request_json(&frames)).send().await.unwrap();
     assert_eq!(png16.headers()["content-type"], "image/png");
     assert_eq!(png16.headers()["x-flowdepth-scale"], "256");
+    assert_eq!(png16.headers()["x-flowdepth-saturated"], "0");
     let depth16 = decode_depth_png(&png16.bytes().await.unwrap(), 256.0).unwrap();
     let cli_depth = decode_npy_map(&std::fs::read(out.join(format!("{name}.depth.npy"))).unwrap()).unwrap();
     for (a, b) in depth16.data.iter().zip(&cli_depth.data) {
         assert!((a - b).abs() <= 0.5 / 256.0 + 1e-6 || (*b > 0.0 && *a == 1.0 / 256.0), "{a} vs {b}");
+    }
+    // At a scale whose range ends inside the scene, the far pixels are stored as the
+    // largest value and counted.
+    let mut sorted = cli_depth.data.clone();
+    sorted.sort_by(f32::total_cmp);
+    let scale = 65534.0 / sorted[sorted.len() / 2];
+    let largest = 65534.0 / scale;
+    let mut fine = request_json(&frames);
+    fine["output"] = json!({"depth_scale": scale});
+    let fine16 = server.post(&format!("/v1/estimate?target={first}&format=png16")).json(&fine).send().await.unwrap();
+    assert_eq!(fine16.status(), 200);
+    let beyond = cli_depth.data.iter().filter(|&&d| d > largest).count();
+    assert!(beyond > 0 && beyond < cli_depth.data.len(), "{beyond} depths beyond {largest} m");
+    assert_eq!(fine16.headers()["x-flowdepth-saturated"], beyond.to_string().as_str());
+    let depth16 = decode_depth_png(&fine16.bytes().await.unwrap(), scale).unwrap();
+    for (a, b) in depth16.data.iter().zip(&cli_depth.data) {
+        assert!((a - b.min(largest)).abs() <= 0.5 / scale + 1e-5, "{a} vs {b}");
     }
     let viz = server.post(&format!("/v1/estimate?target={first}&format=viz")).json(&request_json(&frames)).send().await.unwrap();
     assert_eq!(viz.status(), 200);

@@ -125,8 +125,6 @@ pub struct OutputSpec {
     pub encoding: MapEncoding,
     /// PNG16 depth: stored value per metre.
     pub depth_scale: f32,
-    /// The request field the scale came from, blamed when a depth does not fit PNG16.
-    depth_scale_field: &'static str,
     pub viz: bool,
 }
 
@@ -138,7 +136,7 @@ impl OutputSpec {
         if !(depth_scale.is_finite() && depth_scale >= 1.0) {
             return Err(Error::invalid(field, format!("must be a finite number >= 1 (stored values per metre), got {depth_scale}")));
         }
-        Ok(OutputSpec { encoding, depth_scale, depth_scale_field: field, viz })
+        Ok(OutputSpec { encoding, depth_scale, viz })
     }
 }
 
@@ -355,6 +353,8 @@ pub struct EncodedMap {
     pub height: usize,
     /// PNG16: stored value per unit.
     pub scale: Option<f32>,
+    /// PNG16 depth: pixels beyond the largest storable depth (65534 / scale), stored as it.
+    pub saturated: usize,
     pub data: Vec<u8>,
 }
 
@@ -366,14 +366,22 @@ pub struct EncodedTarget {
     pub viz_png: Option<Vec<u8>>,
 }
 
-/// Encodes a map, or says why PNG16 cannot hold it at `scale`.
-fn encode_map(map: &ScalarMap, encoding: MapEncoding, scale: f32) -> std::result::Result<EncodedMap, String> {
-    let (data, scale) = match encoding {
-        MapEncoding::Float32 => (map.data.iter().flat_map(|v| v.to_le_bytes()).collect(), None),
-        MapEncoding::Npy => (npy::encode_npy_map(map), None),
-        MapEncoding::Png16 => (depth::encode_depth_png16(map, scale).map_err(|m| format!("cannot encode as PNG16: {m}"))?, Some(scale)),
+/// Encodes a map (depth in metres or confidence in [0, 1]); under PNG16 a depth beyond the
+/// largest the format holds at `scale` is stored as that largest value (KITTI's 256 holds
+/// up to 255.99 m: a far sky pixel can be beyond), and counted in `saturated`.
+fn encode_map(map: &ScalarMap, encoding: MapEncoding, scale: f32) -> Result<EncodedMap> {
+    let (data, scale, saturated) = match encoding {
+        MapEncoding::Float32 => (map.data.iter().flat_map(|v| v.to_le_bytes()).collect(), None, 0),
+        MapEncoding::Npy => (npy::encode_npy_map(map), None, 0),
+        MapEncoding::Png16 => {
+            let largest = depth::largest_png16_depth(scale);
+            let saturated = map.data.iter().filter(|&&d| d > largest).count();
+            let clamped = Grid { width: map.width, height: map.height, data: map.data.iter().map(|&d| d.min(largest)).collect() };
+            let png = depth::encode_depth_png16(&clamped, scale).map_err(|m| Error::Internal(format!("cannot encode as PNG16: {m}")))?;
+            (png, Some(scale), saturated)
+        }
     };
-    Ok(EncodedMap { encoding, width: map.width, height: map.height, scale, data })
+    Ok(EncodedMap { encoding, width: map.width, height: map.height, scale, saturated, data })
 }
 
 /// Encodes every target's depth, confidence and (when asked) colourised depth.
@@ -382,9 +390,8 @@ pub fn encode_results(results: &[TargetResult], output: &OutputSpec) -> Result<V
         .iter()
         .map(|r| {
             Ok(EncodedTarget {
-                depth: encode_map(&r.depth, output.encoding, output.depth_scale).map_err(|m| Error::invalid(output.depth_scale_field, m))?,
-                // Confidences lie in [0, 1], which PNG16 holds at this scale.
-                confidence: encode_map(&r.confidence, output.encoding, CONFIDENCE_SCALE).map_err(|m| Error::Internal(format!("confidence: {m}")))?,
+                depth: encode_map(&r.depth, output.encoding, output.depth_scale)?,
+                confidence: encode_map(&r.confidence, output.encoding, CONFIDENCE_SCALE)?,
                 viz_png: if output.viz {
                     Some(img::encode_png_rgb(&viz::depth_to_rgb(&r.depth, None)).map_err(|m| Error::Internal(format!("viz PNG: {m}")))?)
                 } else {

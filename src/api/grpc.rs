@@ -190,7 +190,7 @@ fn dense_map(m: EncodedMap) -> pb::DenseMap {
         MapEncoding::Png16 => pb::MapEncoding::Png16,
         MapEncoding::Npy => pb::MapEncoding::Npy,
     };
-    pb::DenseMap { encoding: encoding as i32, width: m.width as u32, height: m.height as u32, data: m.data.into(), scale: m.scale.unwrap_or(0.0) }
+    pb::DenseMap { encoding: encoding as i32, width: m.width as u32, height: m.height as u32, data: m.data.into(), scale: m.scale.unwrap_or(0.0), saturated: m.saturated as u64 }
 }
 
 fn flat(rows: [[f64; 4]; 4]) -> Vec<f64> {

@@ -335,13 +335,17 @@ pub struct EncodedMapJson {
     pub height: usize,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub scale: Option<f32>,
+    /// PNG16 depth: pixels beyond the largest storable depth (65534 / scale), stored as it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub saturated: Option<usize>,
     /// base64.
     pub data: String,
 }
 
 impl From<&EncodedMap> for EncodedMapJson {
     fn from(m: &EncodedMap) -> Self {
-        EncodedMapJson { encoding: m.encoding, width: m.width, height: m.height, scale: m.scale, data: BASE64.encode(&m.data) }
+        let saturated = m.scale.map(|_| m.saturated);
+        EncodedMapJson { encoding: m.encoding, width: m.width, height: m.height, scale: m.scale, saturated, data: BASE64.encode(&m.data) }
     }
 }
 
@@ -583,6 +587,7 @@ fn respond(mut done: Estimated, query: &EstimateQuery) -> Result<Reply> {
         let mut headers = vec![("x-flowdepth-width", m.width.to_string()), ("x-flowdepth-height", m.height.to_string())];
         if let Some(s) = m.scale {
             headers.push(("x-flowdepth-scale", s.to_string()));
+            headers.push(("x-flowdepth-saturated", m.saturated.to_string()));
         }
         let content_type = match format {
             FileFormat::Png16 => "image/png",

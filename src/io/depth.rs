@@ -40,6 +40,11 @@ pub fn read_depth_png(path: impl AsRef<Path>, scale: f32) -> crate::Result<Scala
     read_with(path.as_ref(), |bytes| decode_depth_png(bytes, scale))
 }
 
+/// The largest depth a 16-bit PNG holds at `scale`: 65534 / scale.
+pub fn largest_png16_depth(scale: f32) -> f32 {
+    (INVALID - 1) as f32 / scale
+}
+
 /// The stored 16-bit value of one depth, or why it cannot be stored.
 fn quantise(depth: f32, scale: f32) -> Result<u16, String> {
     if depth.is_nan() || depth < 0.0 {
@@ -49,7 +54,7 @@ fn quantise(depth: f32, scale: f32) -> Result<u16, String> {
     if value > (INVALID - 1) as f64 {
         return Err(format!(
             "depth {depth} overflows 16 bits at scale {scale} (max {} m)",
-            (INVALID - 1) as f32 / scale
+            largest_png16_depth(scale)
         ));
     }
     Ok(if depth > 0.0 { (value as u16).max(1) } else { 0 })
