@@ -376,7 +376,8 @@ fn encode_map(map: &ScalarMap, encoding: MapEncoding, scale: f32) -> Result<Enco
         MapEncoding::Png16 => {
             let largest = depth::largest_png16_depth(scale);
             let saturated = map.data.iter().filter(|&&d| d > largest).count();
-            let clamped = Grid { width: map.width, height: map.height, data: map.data.iter().map(|&d| d.min(largest)).collect() };
+            // (Not `f32::min`, which would turn a NaN into the largest depth.)
+            let clamped = Grid { width: map.width, height: map.height, data: map.data.iter().map(|&d| if d > largest { largest } else { d }).collect() };
             let png = depth::encode_depth_png16(&clamped, scale).map_err(|m| Error::Internal(format!("cannot encode as PNG16: {m}")))?;
             (png, Some(scale), saturated)
         }
@@ -424,5 +425,21 @@ impl ServiceTimings {
             self.proposal_ms += r.timings.proposal_ms;
             self.fusion_ms += r.timings.fusion_ms;
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn png16_depth_beyond_its_range_is_the_largest_value_and_a_nan_is_an_error() {
+        let map = Grid::from_vec(3, 1, vec![1.0, 300.0, 0.0]).unwrap();
+        let e = encode_map(&map, MapEncoding::Png16, 256.0).unwrap();
+        assert_eq!((e.saturated, e.scale), (1, Some(256.0)));
+        assert_eq!(depth::decode_depth_png(&e.data, 256.0).unwrap().data, [1.0, 65534.0 / 256.0, 0.0]);
+        let nan = Grid::from_vec(2, 1, vec![1.0, f32::NAN]).unwrap();
+        assert!(matches!(encode_map(&nan, MapEncoding::Png16, 256.0), Err(Error::Internal(m)) if m.contains("NaN")));
+        assert_eq!(encode_map(&map, MapEncoding::Float32, 256.0).unwrap().saturated, 0);
     }
 }

@@ -113,18 +113,18 @@ impl TrackWindow {
         if let Some(held) = self.frames.iter().find(|f| f.name == frame.name) {
             return Ok(self.skip(SkipKind::InvalidFrame, format!("frames[{sequence}].name: '{}' is already in the window", held.name)));
         }
-        // A frame of another size cannot pair with the window's frames: it starts the
-        // window afresh.
-        if self.frames.front().is_some_and(|f| (f.image.width, f.image.height) != (frame.image.width, frame.image.height)) {
-            self.frames.clear();
-            self.bytes = 0;
-        }
         let size = frame_bytes(&frame);
         if size > self.max_bytes {
             return Ok(self.skip(
                 SkipKind::TooLarge,
                 format!("frames[{sequence}].image: {size} bytes decoded exceed the window's bound of {} bytes (--track-window-bytes)", self.max_bytes),
             ));
+        }
+        // A frame of another size cannot pair with the window's frames: it starts the
+        // window afresh.
+        if self.frames.front().is_some_and(|f| (f.image.width, f.image.height) != (frame.image.width, frame.image.height)) {
+            self.frames.clear();
+            self.bytes = 0;
         }
         while self.frames.len() >= self.max_frames || self.bytes + size > self.max_bytes {
             let old = self.frames.pop_front().expect("non-empty while over the bound");
