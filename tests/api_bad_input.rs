@@ -61,6 +61,24 @@ fn f32_b64(v: &[f32]) -> String {
     BASE64.encode(v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>())
 }
 
+/// A 16-bit PNG (grayscale, or RGB for `rgb`) whose header declares `w` x `h` pixels but
+/// whose data is one pixel's: a decoder that trusts the header allocates the declared size.
+fn png16_declaring(w: u32, h: u32, rgb: bool) -> Vec<u8> {
+    let mut png = Vec::new();
+    let encoded = if rgb {
+        image::DynamicImage::ImageRgb16(image::ImageBuffer::new(1, 1)).write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+    } else {
+        image::DynamicImage::ImageLuma16(image::ImageBuffer::new(1, 1)).write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+    };
+    encoded.unwrap();
+    // The IHDR chunk: length (8..12), type (12..16), width (16..20), height (20..24), ..., CRC (29..33).
+    png[16..20].copy_from_slice(&w.to_be_bytes());
+    png[20..24].copy_from_slice(&h.to_be_bytes());
+    let crc = crc32fast::hash(&png[12..29]);
+    png[29..33].copy_from_slice(&crc.to_be_bytes());
+    png
+}
+
 fn cases() -> Vec<Case> {
     let valid_png = b64(&base()["frames"][0]["image"]["data"]);
     let truncated = BASE64.encode(&valid_png[..valid_png.len() / 2]);
@@ -174,6 +192,13 @@ fn cases() -> Vec<Case> {
         json_case("PNG16 proposal without scale", with(base(), |r| {
             r["proposals"] = json!([{"target": 1, "depth": {"data": BASE64.encode(b"x"), "encoding": "png16"}}]);
         }), 400, &["proposals[0].depth.scale", "needs its scale"]),
+        // Refused from the header: decoded, these PNGs of a few hundred bytes would hold 20 and 60 GB.
+        json_case("PNG16 proposal declaring 100000x100000 pixels", with(base(), |r| {
+            r["proposals"] = json!([{"target": 1, "depth": {"data": BASE64.encode(png16_declaring(100_000, 100_000, false)), "encoding": "png16", "scale": 256.0}}]);
+        }), 400, &["proposals[0].depth", "map is 100000x100000 but frame '001' is 48x36"]),
+        json_case("KITTI flow PNG declaring 100000x100000 pixels", with(base(), |r| {
+            r["flows"] = json!([{"target": 2, "source": 0, "flow": {"data": BASE64.encode(png16_declaring(100_000, 100_000, true)), "encoding": "kitti_png"}}]);
+        }), 400, &["flows[0].flow", "flow is 100000x100000 but frame '002' is 48x36"]),
         json_case("flow of the wrong size", with(base(), |r| {
             r["flows"] = json!([{"target": 2, "source": 0, "flow": {"data": BASE64.encode(encode_npy_flow(&Grid::filled(10, 10, [0.0f32; 2]))), "encoding": "npy"}}]);
         }), 400, &["flows[0].flow", "flow is 10x10 but frame '002' is 48x36"]),

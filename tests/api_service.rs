@@ -1,5 +1,6 @@
 //! The service's protections and plumbing: readiness and gRPC health until warm-up, panic
-//! isolation, overload (429 / RESOURCE_EXHAUSTED with Retry-After), deadlines (server and
+//! isolation, overload (429 / RESOURCE_EXHAUSTED with Retry-After, also for clients still
+//! sending their bodies), deadlines (server and
 //! gRPC client), metrics, OpenAPI against the served routes, Swagger UI, Info,
 //! reflection, split ports.
 
@@ -152,6 +153,49 @@ async fn overload_is_a_fast_429_with_retry_after() {
     }
     assert!(exhausted >= 1);
     let _ = grpc.info(pb::InfoRequest {}).await.unwrap();
+}
+
+/// A request takes its place before its body is read, so clients still sending bodies
+/// hold the `workers + queue` places and one more request, REST or gRPC, is refused at
+/// once: the bodies the server holds are bounded, however many clients send.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn clients_still_sending_their_bodies_hold_the_places() {
+    use tokio::io::AsyncWriteExt;
+    let limits = flowdepth::api::Limits { workers: 1, queue: 1, ..test_limits() };
+    let server = start_with(None, limits, None, true).await;
+    let addr = server.rest.trim_start_matches("http://").to_string();
+    let mut sending = Vec::new();
+    for _ in 0..2 {
+        let mut s = tokio::net::TcpStream::connect(&addr).await.unwrap();
+        s.write_all(b"POST /v1/estimate HTTP/1.1\r\nHost: flowdepth\r\nContent-Type: application/json\r\nContent-Length: 1000000\r\n\r\n{\"frames\": [").await.unwrap();
+        sending.push(s);
+    }
+    // Once the server has their headers, a third request is a fast 429.
+    let started = Instant::now();
+    let refused = loop {
+        let t = Instant::now();
+        let r = server.post_json(&small()).await;
+        if r.status() == 429 {
+            break (t.elapsed(), r.headers().get("retry-after").is_some(), r.text().await.unwrap());
+        }
+        assert_eq!(r.status(), 200);
+        assert!(started.elapsed() < Duration::from_secs(10), "the unfinished bodies hold no place");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    };
+    assert!(refused.0 < Duration::from_millis(300), "429 took {:?}", refused.0);
+    assert!(refused.1 && refused.2.contains("all 1 workers are busy and the queue of 1 is full"), "{}", refused.2);
+    let e = server.grpc().await.estimate(request_pb(&frames(48, 36, 3, 1))).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e:?}");
+    assert!(e.metadata().get("retry-after").is_some());
+    // When those clients go away, their places are free again.
+    drop(sending);
+    let started = Instant::now();
+    while server.post_json(&small()).await.status() != 200 {
+        assert!(started.elapsed() < Duration::from_secs(10), "the places are not freed");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert!(server.grpc().await.estimate(request_pb(&frames(48, 36, 3, 1))).await.is_ok());
+    server.stop().await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -323,7 +367,7 @@ fn every_serve_flag_is_also_an_env_var() {
     let cli = Cli::try_parse_from(["serve", "--queue", "4"]).unwrap();
     assert_eq!(cli.serve.limits().queue, 4, "a flag beats the env var");
     // Limits that would leave a server ready but unable to answer are refused at start.
-    for (flag, value, says) in [("--workers", "0", "must be at least 1"), ("--max-frames", "1", "must be at least 2"), ("--deadline-ms", "0", "must be at least 1"), ("--track-window-frames", "1", "must be at least 2")] {
+    for (flag, value, says) in [("--workers", "0", "must be at least 1"), ("--max-frames", "1", "must be at least 2"), ("--deadline-ms", "0", "must be at least 1"), ("--track-window-frames", "1", "must be at least 2"), ("--max-track-streams", "0", "must be at least 1")] {
         let e = Cli::try_parse_from(["serve", flag, value]).err().unwrap_or_else(|| panic!("{flag} {value} is accepted")).to_string();
         assert!(e.contains(flag) && e.contains(says), "{e}");
     }

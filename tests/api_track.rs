@@ -1,6 +1,7 @@
 //! Track: 40 frames of the ICL-NUIM fixture streamed over gRPC give one result per frame,
 //! in order (depth once an earlier frame of the window is far enough, a skip reason
-//! before), and the window never holds more than its bounds.
+//! before), the window never holds more than its bounds, and a stream beyond
+//! `--max-track-streams` is refused.
 
 mod api_support;
 mod common;
@@ -251,5 +252,31 @@ async fn a_frame_of_another_size_starts_the_track_window_afresh() {
     assert!(!depth(&answers[6]) && !depth(&answers[7]));
     // ... and the frames after them pair with each other again.
     assert!(answers[8..].iter().any(depth), "depth after the crop");
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_track_stream_beyond_the_limit_is_refused_until_one_ends() {
+    let frames = fixture();
+    let server = start_with(None, flowdepth::api::Limits { max_track_streams: 1, ..halved_limits() }, None, true).await;
+    let options = pb::Options { refine: Some(false), ..options_pb() };
+    let message = |i: usize| pb::TrackRequest { frame: Some(frame_pb(&frames[i])), options: (i == 0).then_some(options) };
+    // The first stream stays open: its client has sent one frame and not ended.
+    let (sender, receiver) = tokio::sync::mpsc::channel(4);
+    let mut grpc = server.grpc().await;
+    let mut open = grpc.track(server.request(tokio_stream::wrappers::ReceiverStream::new(receiver))).await.unwrap().into_inner();
+    sender.send(message(0)).await.unwrap();
+    assert!(open.message().await.unwrap().is_some(), "the open stream answers its frame");
+    // A second is refused at once, saying why and when to retry.
+    let refused = server.grpc().await.track(server.request(tokio_stream::iter(vec![message(0)]))).await.unwrap_err();
+    assert_eq!(refused.code(), tonic::Code::ResourceExhausted);
+    assert!(refused.message().contains("all 1 Track stream places are taken (--max-track-streams)"), "{}", refused.message());
+    assert!(refused.metadata().get("retry-after").is_some());
+    // Once the first has ended, a new stream is taken.
+    drop(sender);
+    while open.message().await.unwrap().is_some() {}
+    let (answers, end) = track_all(&server, (0..3).map(message).collect()).await;
+    assert!(end.is_none(), "{end:?}");
+    assert_eq!(answers.len(), 3);
     server.stop().await;
 }

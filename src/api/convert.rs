@@ -244,8 +244,24 @@ fn raw_f32s<'a>(data: &'a [u8], w: usize, h: usize, channels: usize, what: &str,
     Ok(data.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])))
 }
 
-/// Decodes a dense map (depth or confidence).
-pub fn decode_map(map: &MapInput, field: &str) -> Result<ScalarMap> {
+/// A map or flow of `what` for `frame` must have the frame's size.
+fn check_frame_size((width, height): (usize, usize), frame: &Frame, what: &str, field: &str) -> Result<()> {
+    let (w, h) = (frame.image.width, frame.image.height);
+    if (width, height) != (w, h) {
+        return Err(Error::invalid(field, format!("{what} is {width}x{height} but frame '{}' is {w}x{h}", frame.name)));
+    }
+    Ok(())
+}
+
+/// Checks a PNG's size from its header against `frame` before it is decoded: a PNG of a
+/// few hundred kilobytes can declare gigabytes of pixels. (The other encodings carry every
+/// value in their bytes, which the request size bounds.)
+fn check_png_header(bytes: &[u8], frame: &Frame, what: &str, field: &str) -> Result<()> {
+    encoded_size(bytes).map_or(Ok(()), |size| check_frame_size(size, frame, what, field))
+}
+
+/// Decodes a dense map (depth or confidence) for `frame`.
+pub fn decode_map(map: &MapInput, frame: &Frame, field: &str) -> Result<ScalarMap> {
     let bad = |m: String| Error::invalid(field, m);
     match map.encoding {
         MapEncoding::Float32 => {
@@ -254,17 +270,18 @@ pub fn decode_map(map: &MapInput, field: &str) -> Result<ScalarMap> {
         }
         MapEncoding::Png16 => {
             let scale = map.scale.ok_or_else(|| Error::invalid(format!("{field}.scale"), "a 16-bit PNG map needs its scale (stored value per unit)"))?;
+            check_png_header(&map.data, frame, "map", field)?;
             depth::decode_depth_png(&map.data, scale).map_err(bad)
         }
         MapEncoding::Npy => npy::decode_npy_map(&map.data).map_err(bad),
     }
 }
 
-/// Decodes a flow field; KITTI pixels marked invalid become NaN (and are then rejected:
-/// the pipeline needs a dense flow).
-pub fn decode_flow(flow: &FlowInput, field: &str) -> Result<FlowField> {
+/// Decodes a flow field from `frame`, of its size; KITTI pixels marked invalid become NaN
+/// (and are then rejected: the pipeline needs a dense flow).
+pub fn decode_flow(flow: &FlowInput, frame: &Frame, field: &str) -> Result<FlowField> {
     let bad = |m: String| Error::invalid(field, m);
-    match flow.encoding {
+    let decoded = match flow.encoding {
         FlowEncoding::Float32 => {
             let mut v = raw_f32s(&flow.data, flow.width, flow.height, 2, "flow", field)?;
             let data = std::iter::from_fn(|| Some([v.next()?, v.next()?])).collect();
@@ -273,6 +290,7 @@ pub fn decode_flow(flow: &FlowInput, field: &str) -> Result<FlowField> {
         FlowEncoding::Flo => flo::decode_flo(&flow.data).map_err(bad),
         FlowEncoding::Npy => npy::decode_npy_flow(&flow.data).map_err(bad),
         FlowEncoding::KittiPng => {
+            check_png_header(&flow.data, frame, "flow", field)?;
             let (mut f, valid) = kitti_flow::decode_kitti_flow_png(&flow.data).map_err(bad)?;
             for (uv, ok) in f.data.iter_mut().zip(&valid.data) {
                 if !ok {
@@ -281,7 +299,9 @@ pub fn decode_flow(flow: &FlowInput, field: &str) -> Result<FlowField> {
             }
             Ok(f)
         }
-    }
+    }?;
+    check_frame_size((decoded.width, decoded.height), frame, "flow", field)?;
+    Ok(decoded)
 }
 
 /// Validates and decodes a request within `limits`.
@@ -321,8 +341,8 @@ pub fn prepare(input: EstimateInput, limits: &Limits) -> Result<Prepared> {
     let mut external: BTreeMap<usize, Vec<ExternalProposal>> = BTreeMap::new();
     for (k, p) in input.proposals.iter().enumerate() {
         let t = in_range(format!("proposals[{k}].target"), p.target)?;
-        let depth = decode_map(&p.depth, &format!("proposals[{k}].depth"))?;
-        let confidence = p.confidence.as_ref().map(|c| decode_map(c, &format!("proposals[{k}].confidence"))).transpose()?;
+        let depth = decode_map(&p.depth, &frames[t], &format!("proposals[{k}].depth"))?;
+        let confidence = p.confidence.as_ref().map(|c| decode_map(c, &frames[t], &format!("proposals[{k}].confidence"))).transpose()?;
         external.entry(t).or_default().push(ExternalProposal { depth, confidence });
     }
     let mut supplied = BTreeMap::new();
@@ -332,12 +352,7 @@ pub fn prepare(input: EstimateInput, limits: &Limits) -> Result<Prepared> {
         if t == s {
             return Err(Error::invalid(format!("flows[{k}]"), format!("target and source are both frame {t}")));
         }
-        let field = format!("flows[{k}].flow");
-        let flow = decode_flow(&f.flow, &field)?;
-        let tf = &frames[t].image;
-        if !flow.same_size(tf) {
-            return Err(Error::invalid(field, format!("flow is {}x{} but frame '{}' is {}x{}", flow.width, flow.height, frames[t].name, tf.width, tf.height)));
-        }
+        let flow = decode_flow(&f.flow, &frames[t], &format!("flows[{k}].flow"))?;
         if supplied.insert((t, s), flow).is_some() {
             return Err(Error::invalid(format!("flows[{k}]"), format!("a second flow for target {t} and source {s}")));
         }

@@ -6,6 +6,8 @@ use std::pin::Pin;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use axum::extract::State;
+use axum::middleware::Next;
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status, Streaming};
 
@@ -291,6 +293,25 @@ const ESTIMATE: &str = "/flowdepth.v1.DepthService/Estimate";
 const TRACK: &str = "/flowdepth.v1.DepthService/Track";
 const INFO: &str = "/flowdepth.v1.DepthService/Info";
 
+/// Middleware of the gRPC routes: an Estimate call takes its place in the service
+/// ([`super::service::Inference::hold`]) before tonic decodes its message, and holds it
+/// until the answer is ready; with none free (or not admitted) it is answered at once.
+pub async fn hold_place(State(state): State<Arc<AppState>>, request: axum::extract::Request, next: Next) -> axum::response::Response {
+    if request.uri().path() != ESTIMATE {
+        return next.run(request).await;
+    }
+    let started = Instant::now();
+    let authorization = request.headers().get("authorization").and_then(|v| v.to_str().ok());
+    match state.admit(authorization).and_then(|_| state.inference.hold()) {
+        Ok(_place) => next.run(request).await,
+        Err(e) => {
+            let status = to_status(&e);
+            state.metrics.observe_request(ESTIMATE, code_name(status.code()), started.elapsed());
+            status.into_http()
+        }
+    }
+}
+
 impl GrpcApi {
     /// Readiness and the bearer token; the deadline (the server's, or the client's if
     /// shorter).
@@ -351,11 +372,14 @@ impl pb::depth_service_server::DepthService for GrpcApi {
 
     async fn track(&self, request: Request<Streaming<pb::TrackRequest>>) -> std::result::Result<Response<TrackStream>, Status> {
         let started = Instant::now();
-        if let Err(e) = self.admit(request.metadata()) {
-            let status = to_status(&e);
-            self.state.metrics.observe_request(TRACK, code_name(status.code()), started.elapsed());
-            return Err(status);
-        }
+        let place = match self.admit(request.metadata()).and_then(|_| self.state.open_track_stream()) {
+            Ok(place) => place,
+            Err(e) => {
+                let status = to_status(&e);
+                self.state.metrics.observe_request(TRACK, code_name(status.code()), started.elapsed());
+                return Err(status);
+            }
+        };
         let mut inbound = request.into_inner();
         let (tx, rx) = tokio::sync::mpsc::channel::<std::result::Result<pb::TrackResponse, Status>>(2);
         let state = self.state.clone();
@@ -459,6 +483,8 @@ impl pb::depth_service_server::DepthService for GrpcApi {
                     break;
                 }
             }
+            // The place is free before the client sees the stream end.
+            drop(place);
             state.metrics.observe_request(TRACK, code_name(code), started.elapsed());
         });
         Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))))

@@ -79,6 +79,10 @@ pub struct ServeArgs {
     /// Track: most decoded image bytes (width x height x 3 per frame) held per stream.
     #[arg(long, env = "FLOWDEPTH_TRACK_WINDOW_BYTES", value_parser = at_least(1usize), default_value_t = 64 << 20)]
     pub track_window_bytes: usize,
+    /// Track: most streams open at once (each holds up to --track-window-bytes); a stream
+    /// beyond is refused with RESOURCE_EXHAUSTED.
+    #[arg(long, env = "FLOWDEPTH_MAX_TRACK_STREAMS", value_parser = at_least(1usize), default_value_t = 16)]
+    pub max_track_streams: usize,
     /// Require `Authorization: Bearer TOKEN` (gRPC metadata `authorization`) on the API;
     /// health, readiness, metrics and docs stay open.
     #[arg(long, env = "FLOWDEPTH_AUTH_TOKEN", hide_env_values = true)]
@@ -113,6 +117,7 @@ pub struct Limits {
     pub deadline: Duration,
     pub track_window_frames: usize,
     pub track_window_bytes: usize,
+    pub max_track_streams: usize,
 }
 
 impl ServeArgs {
@@ -127,6 +132,7 @@ impl ServeArgs {
             deadline: Duration::from_millis(self.deadline_ms.max(1)),
             track_window_frames: self.track_window_frames.max(2),
             track_window_bytes: self.track_window_bytes,
+            max_track_streams: self.max_track_streams,
         }
     }
 }

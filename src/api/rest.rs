@@ -375,6 +375,7 @@ pub struct LimitsJson {
     pub deadline_ms: u64,
     pub track_window_frames: u32,
     pub track_window_bytes: u64,
+    pub max_track_streams: u32,
 }
 
 impl From<InfoJson> for pb::InfoResponse {
@@ -398,6 +399,7 @@ impl From<InfoJson> for pb::InfoResponse {
                 deadline_ms: l.deadline_ms,
                 track_window_frames: l.track_window_frames,
                 track_window_bytes: l.track_window_bytes,
+                max_track_streams: l.max_track_streams,
             }),
             auth_required: i.auth_required,
         }
@@ -715,6 +717,7 @@ async fn estimate(State(state): State<Arc<AppState>>, query: std::result::Result
             return Err(Error::invalid("query", "map picks the file of ?target&format=png16|npy|float32 (viz is always the colourised depth)"));
         }
         let limits = *state.inference.limits();
+        let _place = state.inference.hold()?;
         let body = read_body(request, limits.max_request_bytes).await?;
         let deadline = Instant::now() + limits.deadline;
         let metrics = state.metrics.clone();

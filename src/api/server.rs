@@ -7,7 +7,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use tokio::net::TcpListener;
-use tokio::sync::watch;
+use tokio::sync::{OwnedSemaphorePermit, Semaphore, watch};
 use tonic_health::ServingStatus;
 use tonic_health::server::HealthReporter;
 
@@ -18,6 +18,10 @@ use super::service::{Engine, Inference};
 use super::{LogFormat, ServeArgs, grpc, pb, rest};
 use crate::error::{Error, Result};
 
+/// The Retry-After of a Track stream refused for `--max-track-streams` (how long the
+/// open ones last is up to their clients).
+const TRACK_STREAM_RETRY_S: u64 = 5;
+
 /// What every handler shares.
 pub struct AppState {
     pub inference: Arc<Inference>,
@@ -26,6 +30,8 @@ pub struct AppState {
     draining: AtomicBool,
     auth_token: Option<String>,
     health: HealthReporter,
+    /// One permit per Track stream that may be open at once (`--max-track-streams`).
+    track_streams: Arc<Semaphore>,
 }
 
 /// Decrements the in-flight gauge when dropped.
@@ -49,6 +55,15 @@ impl AppState {
     pub fn in_flight(&self) -> InFlight {
         self.metrics.in_flight.inc();
         InFlight(self.metrics.clone())
+    }
+
+    /// A place for one more Track stream, held until it is dropped; an error when
+    /// `--max-track-streams` are open.
+    pub fn open_track_stream(&self) -> Result<OwnedSemaphorePermit> {
+        self.track_streams.clone().try_acquire_owned().map_err(|_| Error::Overloaded {
+            message: format!("all {} Track stream places are taken (--max-track-streams)", self.inference.limits().max_track_streams),
+            retry_after_s: TRACK_STREAM_RETRY_S,
+        })
     }
 
     pub fn auth_required(&self) -> bool {
@@ -112,6 +127,7 @@ impl AppState {
                 deadline_ms: limits.deadline.as_millis() as u64,
                 track_window_frames: limits.track_window_frames as u32,
                 track_window_bytes: limits.track_window_bytes as u64,
+                max_track_streams: limits.max_track_streams as u32,
             },
             auth_required: self.auth_required(),
         }
@@ -163,6 +179,7 @@ impl Server {
             draining: AtomicBool::new(false),
             auth_token: config.auth_token.clone().filter(|t| !t.is_empty()),
             health,
+            track_streams: Arc::new(Semaphore::new(limits.max_track_streams)),
         });
         let reflection = tonic_reflection::server::Builder::configure()
             .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
@@ -176,7 +193,8 @@ impl Server {
         let grpc_router = tonic::service::Routes::new(depth)
             .add_service(health_service)
             .add_service(reflection)
-            .into_axum_router();
+            .into_axum_router()
+            .layer(axum::middleware::from_fn_with_state(state.clone(), grpc::hold_place));
         let rest_router = rest::router(state.clone());
         let bind = |addr: SocketAddr| async move { TcpListener::bind(addr).await.map_err(|e| Error::Internal(format!("cannot listen on {addr}: {e}"))) };
         let (stop, stopped) = watch::channel(false);

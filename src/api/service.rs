@@ -11,6 +11,7 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use rand::SeedableRng;
+use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
 use super::Limits;
 use super::config::FlowBackend;
@@ -137,7 +138,12 @@ pub struct Inference {
     /// Exponential moving average of a job's run time, microseconds (for Retry-After).
     average_us: Arc<AtomicU64>,
     metrics: Arc<Metrics>,
+    /// The requests the service holds at once, `workers + queue` ([`Inference::hold`]).
+    places: Arc<Semaphore>,
 }
+
+/// A request's place among the `workers + queue` the service holds; free when dropped.
+pub type Place = OwnedSemaphorePermit;
 
 impl Inference {
     /// Starts `engine.limits.workers` worker threads behind a queue of
@@ -162,6 +168,7 @@ impl Inference {
             workers: Mutex::new(workers),
             average_us: Arc::new(AtomicU64::new(200_000)),
             metrics,
+            places: Arc::new(Semaphore::new(limits.workers + limits.queue)),
         }))
     }
 
@@ -171,6 +178,13 @@ impl Inference {
 
     pub fn limits(&self) -> &Limits {
         &self.engine.limits
+    }
+
+    /// Takes a place for a request before its body is read (REST) or decoded (gRPC), so
+    /// that at most `workers + queue` bodies are held at once, whatever the number of
+    /// clients: with none free it is [`Error::Overloaded`] at once, as a full queue is.
+    pub fn hold(&self) -> Result<Place> {
+        self.places.clone().try_acquire_owned().map_err(|_| self.overloaded())
     }
 
     /// Runs `f` on a worker by `deadline`. A full queue is [`Error::Overloaded`] at once; a

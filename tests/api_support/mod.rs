@@ -35,6 +35,7 @@ pub fn test_limits() -> Limits {
         deadline: Duration::from_secs(60),
         track_window_frames: 8,
         track_window_bytes: 64 << 20,
+        max_track_streams: 16,
     }
 }
 
