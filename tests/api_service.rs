@@ -198,6 +198,54 @@ async fn clients_still_sending_their_bodies_hold_the_places() {
     server.stop().await;
 }
 
+/// A body that stops arriving does not hold its place for ever: REST answers 504 once
+/// --deadline-ms has passed without it, gRPC DEADLINE_EXCEEDED at twice that (the limit
+/// of the whole call), and the place is free again.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_body_that_stops_arriving_loses_its_place_at_the_deadline() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let limits = flowdepth::api::Limits { workers: 1, queue: 0, deadline: Duration::from_millis(500), ..test_limits() };
+    let server = start_with(None, limits, None, true).await;
+    let addr = server.rest.trim_start_matches("http://").to_string();
+    let mut s = tokio::net::TcpStream::connect(&addr).await.unwrap();
+    let started = Instant::now();
+    s.write_all(b"POST /v1/estimate HTTP/1.1\r\nHost: flowdepth\r\nContent-Type: application/json\r\nContent-Length: 1000000\r\n\r\n{\"frames\": [").await.unwrap();
+    let mut answer = Vec::new();
+    let mut buf = [0u8; 4096];
+    while !String::from_utf8_lossy(&answer).contains("(--deadline-ms)") {
+        let n = tokio::time::timeout(Duration::from_secs(10), s.read(&mut buf)).await.expect("an answer within 10 s").unwrap();
+        assert!(n > 0, "closed without an answer: {}", String::from_utf8_lossy(&answer));
+        answer.extend_from_slice(&buf[..n]);
+    }
+    let answer = String::from_utf8_lossy(&answer);
+    assert!(answer.starts_with("HTTP/1.1 504"), "{answer}");
+    assert!(answer.contains("the request body did not arrive within 500 ms (--deadline-ms)"), "{answer}");
+    assert!(started.elapsed() >= Duration::from_millis(450), "{:?}", started.elapsed());
+    // The only place (1 worker, no queue) is free again.
+    assert_eq!(server.post_json(&small()).await.status(), 200);
+
+    // gRPC: the message's length prefix says 1000 bytes, and 2 of them arrive.
+    let tcp = tokio::net::TcpStream::connect(server.grpc.trim_start_matches("http://")).await.unwrap();
+    let (client, connection) = h2::client::handshake(tcp).await.unwrap();
+    tokio::spawn(connection);
+    let mut client = client.ready().await.unwrap();
+    let request = axum::http::Request::post(format!("{}/flowdepth.v1.DepthService/Estimate", server.grpc))
+        .header("content-type", "application/grpc")
+        .header("te", "trailers")
+        .body(())
+        .unwrap();
+    let started = Instant::now();
+    let (response, mut body) = client.send_request(request, false).unwrap();
+    body.send_data(bytes::Bytes::from_static(&[0, 0, 0, 3, 232, 10, 0]), false).unwrap();
+    let response = tokio::time::timeout(Duration::from_secs(10), response).await.expect("an answer within 10 s").unwrap();
+    let header = |name: &str| response.headers().get(name).map(|v| v.to_str().unwrap().to_string());
+    assert_eq!(header("grpc-status").as_deref(), Some("4"), "DEADLINE_EXCEEDED: {:?}", response.headers());
+    assert!(header("grpc-message").unwrap().contains("did%20not%20end%20within%201000%20ms"), "{:?}", header("grpc-message"));
+    assert!(started.elapsed() >= Duration::from_millis(950), "{:?}", started.elapsed());
+    assert!(server.grpc().await.estimate(request_pb(&frames(48, 36, 3, 1))).await.is_ok());
+    server.stop().await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn deadlines_give_504_and_deadline_exceeded() {
     let (flow, _) = test_flow(700, true);

@@ -296,20 +296,26 @@ const INFO: &str = "/flowdepth.v1.DepthService/Info";
 /// Middleware of the gRPC routes: an Estimate call takes its place in the service
 /// ([`super::service::Inference::hold`]) before tonic decodes its message, and holds it
 /// until the answer is ready; with none free (or not admitted) it is answered at once.
+/// The call must end within twice the deadline (its computation has one deadline, so
+/// only a message that arrives too slowly meets this one): it cannot hold its place for ever.
 pub async fn hold_place(State(state): State<Arc<AppState>>, request: axum::extract::Request, next: Next) -> axum::response::Response {
     if request.uri().path() != ESTIMATE {
         return next.run(request).await;
     }
     let started = Instant::now();
     let authorization = request.headers().get("authorization").and_then(|v| v.to_str().ok());
-    match state.admit(authorization).and_then(|_| state.inference.hold()) {
-        Ok(_place) => next.run(request).await,
-        Err(e) => {
-            let status = to_status(&e);
-            state.metrics.observe_request(ESTIMATE, code_name(status.code()), started.elapsed());
-            status.into_http()
-        }
-    }
+    let limit = 2 * state.inference.limits().deadline;
+    let result = match state.admit(authorization).and_then(|_| state.inference.hold()) {
+        Ok(_place) => tokio::time::timeout(limit, next.run(request)).await.map_err(|_| {
+            Error::DeadlineExceeded(format!("the call did not end within {} ms, twice --deadline-ms: its message arrived too slowly", limit.as_millis()))
+        }),
+        Err(e) => Err(e),
+    };
+    result.unwrap_or_else(|e| {
+        let status = to_status(&e);
+        state.metrics.observe_request(ESTIMATE, code_name(status.code()), started.elapsed());
+        status.into_http()
+    })
 }
 
 impl GrpcApi {

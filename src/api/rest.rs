@@ -718,7 +718,10 @@ async fn estimate(State(state): State<Arc<AppState>>, query: std::result::Result
         }
         let limits = *state.inference.limits();
         let _place = state.inference.hold()?;
-        let body = read_body(request, limits.max_request_bytes).await?;
+        // A body that stops arriving would hold its place for ever.
+        let body = tokio::time::timeout(limits.deadline, read_body(request, limits.max_request_bytes))
+            .await
+            .map_err(|_| Error::DeadlineExceeded(format!("the request body did not arrive within {} ms (--deadline-ms)", limits.deadline.as_millis())))??;
         let deadline = Instant::now() + limits.deadline;
         let metrics = state.metrics.clone();
         state
