@@ -1,7 +1,7 @@
 //! Track: 40 frames of the ICL-NUIM fixture streamed over gRPC give one result per frame,
 //! in order (depth once an earlier frame of the window is far enough, a skip reason
-//! before), the window never holds more than its bounds, and a stream beyond
-//! `--max-track-streams` is refused.
+//! before), the window never holds more than its bounds, a stream beyond
+//! `--max-track-streams` is refused, and a quiet one is ended.
 
 mod api_support;
 mod common;
@@ -278,5 +278,33 @@ async fn a_track_stream_beyond_the_limit_is_refused_until_one_ends() {
     let (answers, end) = track_all(&server, (0..3).map(message).collect()).await;
     assert!(end.is_none(), "{end:?}");
     assert_eq!(answers.len(), 3);
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_track_stream_that_sends_nothing_for_the_deadline_is_ended() {
+    let frames = fixture();
+    let limits = flowdepth::api::Limits { max_track_streams: 1, deadline: std::time::Duration::from_millis(500), ..halved_limits() };
+    let server = start_with(None, limits, None, true).await;
+    let options = pb::Options { refine: Some(false), ..options_pb() };
+    let (sender, receiver) = tokio::sync::mpsc::channel(4);
+    let mut grpc = server.grpc().await;
+    let mut idle = grpc.track(server.request(tokio_stream::wrappers::ReceiverStream::new(receiver))).await.unwrap().into_inner();
+    sender.send(pb::TrackRequest { frame: Some(frame_pb(&frames[0])), options: Some(options) }).await.unwrap();
+    assert!(idle.message().await.unwrap().is_some(), "the stream answers its frame");
+    // Its client goes quiet (without ending the stream): the server ends it...
+    let started = std::time::Instant::now();
+    let end = tokio::time::timeout(std::time::Duration::from_secs(10), idle.message())
+        .await
+        .expect("the server ends the quiet stream within 10 s")
+        .expect_err("the stream ends with an error");
+    assert_eq!(end.code(), tonic::Code::DeadlineExceeded, "{end:?}");
+    assert!(end.message().contains("no message for 500 ms (--deadline-ms)"), "{}", end.message());
+    assert!(started.elapsed() >= std::time::Duration::from_millis(250), "{:?}", started.elapsed());
+    // ... and its place is free for another.
+    let (answers, end) = track_all(&server, vec![pb::TrackRequest { frame: Some(frame_pb(&frames[0])), options: Some(options) }]).await;
+    assert!(end.is_none(), "{end:?}");
+    assert_eq!(answers.len(), 1);
+    drop(sender);
     server.stop().await;
 }

@@ -398,11 +398,22 @@ impl pb::depth_service_server::DepthService for GrpcApi {
             let mut sequence = 0u64;
             let mut code = tonic::Code::Ok;
             loop {
-                let message = match inbound.message().await {
-                    Ok(Some(m)) => m,
-                    Ok(None) => break,
-                    Err(status) => {
+                // A stream that sends nothing for --deadline-ms is ended: it would hold
+                // one of the --max-track-streams places for ever.
+                let message = match tokio::time::timeout(limits.deadline, inbound.message()).await {
+                    Ok(Ok(Some(m))) => m,
+                    Ok(Ok(None)) => break,
+                    Ok(Err(status)) => {
                         code = status.code();
+                        break;
+                    }
+                    Err(_) => {
+                        let status = to_status(&Error::DeadlineExceeded(format!(
+                            "no message for {} ms (--deadline-ms): the stream is ended, and its place freed",
+                            limits.deadline.as_millis()
+                        )));
+                        code = status.code();
+                        let _ = tx.send(Err(status)).await;
                         break;
                     }
                 };

@@ -58,7 +58,8 @@ pub struct ServeArgs {
     #[arg(long, env = "FLOWDEPTH_QUEUE", default_value_t = 8)]
     pub queue: usize,
     /// Per-request deadline in milliseconds (504 / DEADLINE_EXCEEDED); a shorter gRPC
-    /// client deadline (grpc-timeout) wins.
+    /// client deadline (grpc-timeout) wins. Also the longest a REST body may take to
+    /// arrive and a Track stream may send nothing.
     #[arg(long, env = "FLOWDEPTH_DEADLINE_MS", value_parser = at_least(1u64), default_value_t = 60_000)]
     pub deadline_ms: u64,
     /// Largest request: REST body and gRPC message, bytes.
