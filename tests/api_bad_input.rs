@@ -348,7 +348,13 @@ fn cases() -> Vec<Case> {
         grpc_case("gRPC: too many frames", {
             let f = frames(48, 36, 7, 8);
             request_pb(&f)
-        }, tonic::Code::OutOfRange, &["frames", "7 frames exceed the limit of 6"]),
+        }, tonic::Code::OutOfRange, &["frames", "more than 6 frames in the message"]),
+        // 200 KB on the wire; decoded, each empty frame would be some hundred bytes.
+        grpc_case("gRPC: 100000 empty frames", pb::EstimateRequest { frames: vec![pb::Frame::default(); 100_000], ..base_pb() }, tonic::Code::OutOfRange, &[
+            "frames",
+            "more than 6 frames in the message (a window holds at most 6 frames, --max-frames; counted before decoding it)",
+        ]),
+        grpc_case("gRPC: 100 empty flows", pb::EstimateRequest { flows: vec![pb::SuppliedFlow::default(); 100], ..base_pb() }, tonic::Code::OutOfRange, &["flows", "more than 30 flows in the message"]),
         grpc_case("gRPC: message over the decode limit", with_pb(base_pb(), |r| {
             r.frames[0].image = Some(pb::Image { kind: Some(pb::image::Kind::Encoded(vec![0u8; (2 << 20) + 1].into())) });
         }), tonic::Code::OutOfRange, &["message length too large"]),

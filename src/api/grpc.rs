@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use axum::extract::State;
 use axum::middleware::Next;
-use tokio_stream::Stream;
+use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 
 use super::config::FlowBackend;
@@ -18,13 +18,14 @@ use super::convert::{
 };
 use super::error::{code_name, to_status};
 use super::pb;
+use super::Limits;
 use super::server::AppState;
 use super::service::estimate_job;
 use super::track::{SkipKind, TrackOutcome, TrackWindow};
 use crate::camera::{Intrinsics, PoseConvention};
 use crate::error::{Error, Result};
 use crate::flow::builtin::Preset;
-use crate::fusion::FusionMode;
+use crate::fusion::{FusionMode, SLOTS};
 use crate::pipeline::{Direction, Options, ScaleFrom, TargetResult};
 use crate::outputs::{OutputOptions, target_summary};
 use crate::refine::RefineOptions;
@@ -298,16 +299,42 @@ const INFO: &str = "/flowdepth.v1.DepthService/Info";
 /// until the answer is ready; with none free (or not admitted) it is answered at once.
 /// The call must end within twice the deadline (its computation has one deadline, so
 /// only a message that arrives too slowly meets this one): it cannot hold its place for ever.
+/// Its message is read here and its repeated fields counted ([`check_counts`]) before
+/// tonic decodes it.
 pub async fn hold_place(State(state): State<Arc<AppState>>, request: axum::extract::Request, next: Next) -> axum::response::Response {
     if request.uri().path() != ESTIMATE {
         return next.run(request).await;
     }
     let started = Instant::now();
-    let authorization = request.headers().get("authorization").and_then(|v| v.to_str().ok());
-    let limit = 2 * state.inference.limits().deadline;
-    let result = match state.admit(authorization).and_then(|_| state.inference.hold()) {
-        Ok(_place) => tokio::time::timeout(limit, next.run(request)).await.map_err(|_| {
-            Error::DeadlineExceeded(format!("the call did not end within {} ms, twice --deadline-ms: its message arrived too slowly", limit.as_millis()))
+    let admitted = state.admit(request.headers().get("authorization").and_then(|v| v.to_str().ok()));
+    let limits = *state.inference.limits();
+    let limit = 2 * limits.deadline;
+    let call = async move {
+        let (parts, body) = request.into_parts();
+        // The gRPC frame: a compression flag, a 4-byte length, the message.
+        let mut bytes = bytes::BytesMut::new();
+        let mut stream = body.into_data_stream();
+        while let Some(chunk) = stream.next().await {
+            let chunk = chunk.map_err(|e| Error::invalid("message", format!("the request could not be read: {e}")))?;
+            if bytes.len() + chunk.len() > limits.max_request_bytes + 5 {
+                return Err(Error::too_large(
+                    "message",
+                    format!("message length too large: the request exceeds the limit of {} bytes (--max-request-bytes)", limits.max_request_bytes),
+                ));
+            }
+            bytes.extend_from_slice(&chunk);
+        }
+        let bytes = bytes.freeze();
+        if let [0, l0, l1, l2, l3, message @ ..] = &bytes[..]
+            && u32::from_be_bytes([*l0, *l1, *l2, *l3]) as usize == message.len()
+        {
+            check_counts(message, &limits)?;
+        }
+        Ok(next.run(axum::extract::Request::from_parts(parts, axum::body::Body::from(bytes))).await)
+    };
+    let result = match admitted.and_then(|_| state.inference.hold()) {
+        Ok(_place) => tokio::time::timeout(limit, call).await.unwrap_or_else(|_| {
+            Err(Error::DeadlineExceeded(format!("the call did not end within {} ms, twice --deadline-ms: its message arrived too slowly", limit.as_millis())))
         }),
         Err(e) => Err(e),
     };
@@ -316,6 +343,35 @@ pub async fn hold_place(State(state): State<Arc<AppState>>, request: axum::extra
         state.metrics.observe_request(ESTIMATE, code_name(status.code()), started.elapsed());
         status.into_http()
     })
+}
+
+/// Counts the frames, external proposals and flows of an encoded `EstimateRequest` from
+/// its wire format, without decoding it: an empty entry is 2 bytes on the wire and some
+/// hundred in memory, so a message within the byte limit could otherwise decode to
+/// gigabytes. No valid request has more than `max_frames` frames, `SLOTS` proposals per
+/// frame or one flow per ordered pair of frames. A message that is not valid wire format
+/// is left to tonic's decoder.
+fn check_counts(mut message: &[u8], limits: &Limits) -> Result<()> {
+    let n = limits.max_frames;
+    let caps = [(1, "frames", n), (4, "proposals", n * SLOTS), (5, "flows", n * (n - 1))];
+    let mut counts = [0usize; 3];
+    while !message.is_empty() {
+        let Ok((tag, wire_type)) = prost::encoding::decode_key(&mut message) else { return Ok(()) };
+        if let Some(k) = caps.iter().position(|&(field, _, _)| field == tag) {
+            counts[k] += 1;
+            let (_, name, cap) = caps[k];
+            if counts[k] > cap {
+                return Err(Error::too_large(
+                    name,
+                    format!("more than {cap} {name} in the message (a window holds at most {n} frames, --max-frames; counted before decoding it)"),
+                ));
+            }
+        }
+        if prost::encoding::skip_field(wire_type, tag, &mut message, prost::encoding::DecodeContext::default()).is_err() {
+            return Ok(());
+        }
+    }
+    Ok(())
 }
 
 impl GrpcApi {
