@@ -246,6 +246,22 @@ async fn a_body_that_stops_arriving_loses_its_place_at_the_deadline() {
     server.stop().await;
 }
 
+/// With no waiting room (`--queue 0`) a job is taken only by a worker already waiting for
+/// one; the warm-up, sent as the workers start, waits for them rather than failing and
+/// leaving the server never ready.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn without_a_queue_the_server_still_warms_up() {
+    for _ in 0..20 {
+        let server = start_with(None, flowdepth::api::Limits { workers: 1, queue: 0, ..test_limits() }, None, false).await;
+        let started = Instant::now();
+        while server.http.get(format!("{}/readyz", server.rest)).send().await.unwrap().status() != 200 {
+            assert!(started.elapsed() < Duration::from_secs(10), "not ready in 10 s");
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+        server.stop().await;
+    }
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn deadlines_give_504_and_deadline_exceeded() {
     let (flow, _) = test_flow(700, true);

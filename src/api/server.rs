@@ -224,7 +224,15 @@ impl Server {
         tokio::spawn(async move {
             let started = Instant::now();
             let deadline = Instant::now() + Duration::from_secs(600);
-            match warm.inference.run(deadline, |engine, _| engine.warm_up()).await {
+            let warmed = loop {
+                match warm.inference.run(deadline, |engine, _| engine.warm_up()).await {
+                    // Under --queue 0 a job is taken only by a worker already waiting for one,
+                    // and at start the workers may not be yet.
+                    Err(Error::Overloaded { .. }) if Instant::now() < deadline => tokio::time::sleep(Duration::from_millis(10)).await,
+                    warmed => break warmed,
+                }
+            };
+            match warmed {
                 Ok(()) => {
                     if !warm.draining.load(Ordering::SeqCst) {
                         warm.ready.store(true, Ordering::SeqCst);
