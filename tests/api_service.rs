@@ -184,6 +184,14 @@ async fn clients_still_sending_their_bodies_hold_the_places() {
     };
     assert!(refused.0 < Duration::from_millis(300), "429 took {:?}", refused.0);
     assert!(refused.1 && refused.2.contains("all 1 workers are busy and the queue of 1 is full"), "{}", refused.2);
+    // A large body refused for want of a place is read first: its client gets the 429,
+    // not a reset connection.
+    let mut large = small();
+    large["frames"][0]["name"] = json!("x".repeat(1_900_000));
+    for _ in 0..3 {
+        let r = server.post_json(&large).await;
+        assert_eq!(r.status(), 429);
+    }
     let e = server.grpc().await.estimate(request_pb(&frames(48, 36, 3, 1))).await.unwrap_err();
     assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e:?}");
     assert!(e.metadata().get("retry-after").is_some());

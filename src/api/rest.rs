@@ -717,7 +717,15 @@ async fn estimate(State(state): State<Arc<AppState>>, query: std::result::Result
             return Err(Error::invalid("query", "map picks the file of ?target&format=png16|npy|float32 (viz is always the colourised depth)"));
         }
         let limits = *state.inference.limits();
-        let _place = state.inference.hold()?;
+        let _place = match state.inference.hold() {
+            Ok(place) => place,
+            Err(e) => {
+                // Read and drop the body first, as for a 413: a client still sending gets
+                // the 429 rather than a reset connection.
+                drain(request.into_body(), limits.max_request_bytes.saturating_mul(2)).await;
+                return Err(e);
+            }
+        };
         // A body that stops arriving would hold its place for ever.
         let body = tokio::time::timeout(limits.deadline, read_body(request, limits.max_request_bytes))
             .await
