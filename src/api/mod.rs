@@ -128,10 +128,10 @@ impl ServeArgs {
             max_frames: self.max_frames,
             max_pixels: self.max_pixels,
             max_targets: self.max_targets,
-            workers: self.workers.max(1),
+            workers: self.workers,
             queue: self.queue,
-            deadline: Duration::from_millis(self.deadline_ms.max(1)),
-            track_window_frames: self.track_window_frames.max(2),
+            deadline: Duration::from_millis(self.deadline_ms),
+            track_window_frames: self.track_window_frames,
             track_window_bytes: self.track_window_bytes,
             max_track_streams: self.max_track_streams,
         }

@@ -7,14 +7,14 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use tokio::net::TcpListener;
-use tokio::sync::{OwnedSemaphorePermit, Semaphore, watch};
+use tokio::sync::{Semaphore, watch};
 use tonic_health::ServingStatus;
 use tonic_health::server::HealthReporter;
 
 use super::config::{FlowBackend, enum_name};
 use super::metrics::Metrics;
 use super::rest::InfoJson;
-use super::service::{Engine, Inference};
+use super::service::{Engine, Inference, Place};
 use super::{LogFormat, ServeArgs, grpc, pb, rest};
 use crate::error::{Error, Result};
 
@@ -59,7 +59,7 @@ impl AppState {
 
     /// A place for one more Track stream, held until it is dropped; an error when
     /// `--max-track-streams` are open.
-    pub fn open_track_stream(&self) -> Result<OwnedSemaphorePermit> {
+    pub fn open_track_stream(&self) -> Result<Place> {
         self.track_streams.clone().try_acquire_owned().map_err(|_| Error::Overloaded {
             message: format!("all {} Track stream places are taken (--max-track-streams)", self.inference.limits().max_track_streams),
             retry_after_s: TRACK_STREAM_RETRY_S,

@@ -142,7 +142,8 @@ pub struct Inference {
     places: Arc<Semaphore>,
 }
 
-/// A request's place among the `workers + queue` the service holds; free when dropped.
+/// A place among those the service holds at once (a request's among `workers + queue`,
+/// a Track stream's among `--max-track-streams`); free when dropped.
 pub type Place = OwnedSemaphorePermit;
 
 impl Inference {
