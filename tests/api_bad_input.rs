@@ -149,7 +149,18 @@ fn cases() -> Vec<Case> {
         json_case("too many frames", {
             let f = frames(48, 36, 7, 4);
             request_json(&f)
-        }, 413, &["frames", "7 frames exceed the limit of 6"]),
+        }, 413, &["frames", "more than 6 frames in the request"]),
+        // 1.3 MB of JSON; parsed, each empty frame would be some hundred bytes. The first
+        // frame's null pose must not stop the count.
+        json_case("100000 empty frames", json!({"frames": std::iter::once(json!({"image": {}, "c2w": null})).chain(std::iter::repeat_n(json!({"image": {}}), 100_000)).collect::<Vec<_>>()}), 413, &[
+            "frames",
+            "more than 6 frames in the request (a window holds at most 6 frames, --max-frames; counted before it is decoded)",
+        ]),
+        json_case("100000 targets", with(base(), |r| r["targets"] = json!(vec![0; 100_000])), 413, &["targets", "more than 4 targets in the request (--max-targets"]),
+        json_case("50000 empty proposals", with(base(), |r| r["proposals"] = json!(vec![json!({"target": 1, "depth": {}}); 50_000])), 413, &["proposals", "more than 24 proposals in the request"]),
+        json_case("40000 empty flows", with(base(), |r| r["flows"] = json!(vec![json!({"target": 1, "source": 0, "flow": {}}); 40_000])), 413, &["flows", "more than 30 flows in the request"]),
+        json_case("pose with 100000 rows", with(base(), |r| r["frames"][1]["c2w"] = json!(vec![json!([]); 100_000])), 400, &["frames[1].pose", "4 rows of 4 numbers"]),
+        json_case("pose row of 5 numbers", with(base(), |r| r["frames"][2]["c2w"][1] = json!([0, 1, 0, 0, 0])), 400, &["frames[2].pose", "4 rows of 4 numbers"]),
         json_case("too many pixels", {
             let f = frames(160, 120, 3, 5);
             request_json(&f)
@@ -157,7 +168,7 @@ fn cases() -> Vec<Case> {
         json_case("too many targets", {
             let f = frames(48, 36, 6, 6);
             with(request_json(&f), |r| r["targets"] = json!([0, 1, 2, 3, 4]))
-        }, 413, &["targets", "5 targets exceed the limit of 4"]),
+        }, 413, &["targets", "more than 4 targets in the request"]),
         json_case("no source for any target", with(base(), |r| {
             let first = r["frames"][0]["c2w"].clone();
             for f in r["frames"].as_array_mut().unwrap() {
@@ -348,13 +359,15 @@ fn cases() -> Vec<Case> {
         grpc_case("gRPC: too many frames", {
             let f = frames(48, 36, 7, 8);
             request_pb(&f)
-        }, tonic::Code::OutOfRange, &["frames", "more than 6 frames in the message"]),
+        }, tonic::Code::OutOfRange, &["frames", "more than 6 frames in the request"]),
         // 200 KB on the wire; decoded, each empty frame would be some hundred bytes.
         grpc_case("gRPC: 100000 empty frames", pb::EstimateRequest { frames: vec![pb::Frame::default(); 100_000], ..base_pb() }, tonic::Code::OutOfRange, &[
             "frames",
-            "more than 6 frames in the message (a window holds at most 6 frames, --max-frames; counted before decoding it)",
+            "more than 6 frames in the request (a window holds at most 6 frames, --max-frames; counted before it is decoded)",
         ]),
-        grpc_case("gRPC: 100 empty flows", pb::EstimateRequest { flows: vec![pb::SuppliedFlow::default(); 100], ..base_pb() }, tonic::Code::OutOfRange, &["flows", "more than 30 flows in the message"]),
+        // Packed: 100 KB on the wire, 400 KB decoded.
+        grpc_case("gRPC: 100000 targets", pb::EstimateRequest { targets: vec![0; 100_000], ..base_pb() }, tonic::Code::OutOfRange, &["targets", "more than 4 targets in the request (--max-targets"]),
+        grpc_case("gRPC: 100 empty flows", pb::EstimateRequest { flows: vec![pb::SuppliedFlow::default(); 100], ..base_pb() }, tonic::Code::OutOfRange, &["flows", "more than 30 flows in the request"]),
         grpc_case("gRPC: message over the decode limit", with_pb(base_pb(), |r| {
             r.frames[0].image = Some(pb::Image { kind: Some(pb::image::Kind::Encoded(vec![0u8; (2 << 20) + 1].into())) });
         }), tonic::Code::OutOfRange, &["message length too large"]),

@@ -18,14 +18,14 @@ use super::convert::{
 };
 use super::error::{code_name, to_status};
 use super::pb;
-use super::Limits;
+use super::{List, Limits};
 use super::server::AppState;
 use super::service::estimate_job;
 use super::track::{SkipKind, TrackOutcome, TrackWindow};
 use crate::camera::{Intrinsics, PoseConvention};
 use crate::error::{Error, Result};
 use crate::flow::builtin::Preset;
-use crate::fusion::{FusionMode, SLOTS};
+use crate::fusion::FusionMode;
 use crate::pipeline::{Direction, Options, ScaleFrom, TargetResult};
 use crate::outputs::{OutputOptions, target_summary};
 use crate::refine::RefineOptions;
@@ -345,26 +345,27 @@ pub async fn hold_place(State(state): State<Arc<AppState>>, request: axum::extra
     })
 }
 
-/// Counts the frames, external proposals and flows of an encoded `EstimateRequest` from
-/// its wire format, without decoding it: an empty entry is 2 bytes on the wire and some
-/// hundred in memory, so a message within the byte limit could otherwise decode to
-/// gigabytes. No valid request has more than `max_frames` frames, `SLOTS` proposals per
-/// frame or one flow per ordered pair of frames. A message that is not valid wire format
-/// is left to tonic's decoder.
+/// Counts the frames, targets, external proposals and flows of an encoded
+/// `EstimateRequest` from its wire format, without decoding it, against
+/// [`Limits::list_cap`] (a packed `targets` record holds one varint per target, each
+/// ending in a byte below 0x80). A message that is not valid wire format is left to
+/// tonic's decoder.
 fn check_counts(mut message: &[u8], limits: &Limits) -> Result<()> {
-    let n = limits.max_frames;
-    let caps = [(1, "frames", n), (4, "proposals", n * SLOTS), (5, "flows", n * (n - 1))];
-    let mut counts = [0usize; 3];
+    let lists = [(1, List::Frames), (2, List::Targets), (4, List::Proposals), (5, List::Flows)];
+    let mut counts = [0usize; 4];
     while !message.is_empty() {
         let Ok((tag, wire_type)) = prost::encoding::decode_key(&mut message) else { return Ok(()) };
-        if let Some(k) = caps.iter().position(|&(field, _, _)| field == tag) {
-            counts[k] += 1;
-            let (_, name, cap) = caps[k];
-            if counts[k] > cap {
-                return Err(Error::too_large(
-                    name,
-                    format!("more than {cap} {name} in the message (a window holds at most {n} frames, --max-frames; counted before decoding it)"),
-                ));
+        if let Some(k) = lists.iter().position(|&(field, _)| field == tag) {
+            let list = lists[k].1;
+            counts[k] += if list == List::Targets && wire_type == prost::encoding::WireType::LengthDelimited {
+                let mut packed = message;
+                let Ok(len) = prost::encoding::decode_varint(&mut packed) else { return Ok(()) };
+                packed.iter().take(len as usize).filter(|&&b| b < 0x80).count()
+            } else {
+                1
+            };
+            if counts[k] > limits.list_cap(list) {
+                return Err(limits.too_many(list));
             }
         }
         if prost::encoding::skip_field(wire_type, tag, &mut message, prost::encoding::DecodeContext::default()).is_err() {

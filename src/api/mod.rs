@@ -121,6 +121,43 @@ pub struct Limits {
     pub max_track_streams: usize,
 }
 
+/// A list of a request that is counted before the request is decoded.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum List {
+    Frames,
+    Targets,
+    Proposals,
+    Flows,
+}
+
+impl Limits {
+    /// The most entries a valid request has in `list`: `max_frames` frames, `max_targets`
+    /// targets, `SLOTS` external proposals per frame, one client flow per ordered pair of
+    /// frames. An entry takes a few bytes on the wire or in JSON (`{"image":{}},`, `0,`)
+    /// and some hundred decoded, so a request within the byte limit could decode to
+    /// gigabytes: the front ends count these lists before decoding a request.
+    pub fn list_cap(&self, list: List) -> usize {
+        let n = self.max_frames;
+        match list {
+            List::Frames => n,
+            List::Targets => self.max_targets,
+            List::Proposals => n * crate::fusion::SLOTS,
+            List::Flows => n * (n - 1),
+        }
+    }
+
+    /// The error for a request with more than [`Limits::list_cap`] entries in `list`.
+    pub fn too_many(&self, list: List) -> crate::Error {
+        let (name, why) = match list {
+            List::Frames => ("frames", format!("a window holds at most {} frames, --max-frames", self.max_frames)),
+            List::Targets => ("targets", "--max-targets".to_string()),
+            List::Proposals => ("proposals", format!("at most {} per frame of a window of at most {} frames, --max-frames", crate::fusion::SLOTS, self.max_frames)),
+            List::Flows => ("flows", format!("one per ordered pair of a window of at most {} frames, --max-frames", self.max_frames)),
+        };
+        crate::Error::too_large(name, format!("more than {} {name} in the request ({why}; counted before it is decoded)", self.list_cap(list)))
+    }
+}
+
 impl ServeArgs {
     pub fn limits(&self) -> Limits {
         Limits {

@@ -3,6 +3,7 @@
 //! `/healthz`, `/readyz`, `/metrics`, and the OpenAPI document (`/openapi.json`, generated
 //! from these types by utoipa) with Swagger UI at `/docs`.
 
+use std::cell::RefCell;
 use std::collections::{HashMap, HashSet};
 use std::sync::Arc;
 use std::time::Instant;
@@ -28,6 +29,7 @@ use super::convert::{
     ProposalInput, ServiceTimings, TargetRef, DEFAULT_DEPTH_SCALE,
 };
 use super::error::{ApiError, ErrorBody};
+use super::{List, Limits};
 use super::pb;
 use super::server::AppState;
 use super::service::{Estimated, estimate_job};
@@ -441,9 +443,13 @@ fn blob(data: &Option<String>, part: &Option<String>, parts: &HashMap<String, By
     }
 }
 
-fn pose_rows(rows: &[Vec<f64>], field: &str) -> Result<Vec<f64>> {
+fn bad_pose(frame: usize) -> Error {
+    Error::invalid(format!("frames[{frame}].pose"), "expected 4 rows of 4 numbers")
+}
+
+fn pose_rows(rows: &[Vec<f64>], frame: usize) -> Result<Vec<f64>> {
     if rows.len() != 4 || rows.iter().any(|r| r.len() != 4) {
-        return Err(Error::invalid(field, "expected 4 rows of 4 numbers"));
+        return Err(bad_pose(frame));
     }
     Ok(rows.iter().flatten().copied().collect())
 }
@@ -485,8 +491,8 @@ pub fn estimate_input(r: EstimateRequestJson, parts: &HashMap<String, Bytes>) ->
                 }
             };
             let pose = match (&f.c2w, &f.w2c) {
-                (Some(m), None) => Some(PoseInput { matrix: pose_rows(m, &format!("frames[{i}].pose"))?, convention: PoseConvention::CameraToWorld }),
-                (None, Some(m)) => Some(PoseInput { matrix: pose_rows(m, &format!("frames[{i}].pose"))?, convention: PoseConvention::WorldToCamera }),
+                (Some(m), None) => Some(PoseInput { matrix: pose_rows(m, i)?, convention: PoseConvention::CameraToWorld }),
+                (None, Some(m)) => Some(PoseInput { matrix: pose_rows(m, i)?, convention: PoseConvention::WorldToCamera }),
                 (Some(_), Some(_)) => return Err(Error::invalid(format!("frames[{i}].pose"), "give the pose as c2w or w2c, not both")),
                 (None, None) => None,
             };
@@ -557,12 +563,144 @@ pub fn estimate_input(r: EstimateRequestJson, parts: &HashMap<String, Bytes>) ->
 }
 
 /// Parses the JSON request, naming the field of a type error
-/// (`frames[2].intrinsics.fx: invalid type ...`).
-pub fn parse_json(bytes: &[u8]) -> Result<EstimateRequestJson> {
+/// (`frames[2].intrinsics.fx: invalid type ...`); its lists are counted first
+/// ([`check_lists`]).
+pub fn parse_json(bytes: &[u8], limits: &Limits) -> Result<EstimateRequestJson> {
+    check_lists(bytes, limits)?;
     crate::manifest::from_json(bytes).map_err(|e| match e.field {
         Some(field) => Error::invalid(field, e.message),
         None => Error::invalid("body", e.to_string()),
     })
+}
+
+/// Walks the JSON request without building it and holds its top-level `frames`,
+/// `targets`, `proposals` and `flows` to [`Limits::list_cap`] and each frame's pose (`c2w`
+/// or `w2c`) to 4 rows of 4 numbers: `[],` is 3 bytes of JSON and 24 parsed, `{"image":{}},`
+/// 13 and some hundred. A body that is not JSON is left to the parser, which stops at the
+/// same place; the walk reads every value, so nothing after a bad one goes uncounted.
+fn check_lists(bytes: &[u8], limits: &Limits) -> Result<()> {
+    let found = RefCell::new(None);
+    let walk = Walk { at: At::Request, limits, found: &found };
+    let _ = serde::de::DeserializeSeed::deserialize(walk, &mut serde_json::Deserializer::from_slice(bytes));
+    found.into_inner().map_or(Ok(()), Err)
+}
+
+/// Where in the request [`Walk`] is.
+#[derive(Clone, Copy)]
+enum At {
+    Request,
+    List(List),
+    Frame(usize),
+    Pose(usize),
+    PoseRow(usize),
+    Other,
+}
+
+/// One value of [`check_lists`]'s walk; the first list found too long is left in `found`
+/// and the walk stopped.
+#[derive(Clone, Copy)]
+struct Walk<'a> {
+    at: At,
+    limits: &'a Limits,
+    found: &'a RefCell<Option<Error>>,
+}
+
+impl Walk<'_> {
+    fn to(self, at: At) -> Self {
+        Walk { at, ..self }
+    }
+
+    fn stop<E: serde::de::Error>(self, error: Error) -> E {
+        *self.found.borrow_mut() = Some(error);
+        E::custom("stopped")
+    }
+}
+
+/// The key of a map in [`Walk`], as one of the names it looks for.
+struct Key(Option<&'static str>);
+
+impl<'de> Deserialize<'de> for Key {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        struct Names;
+        impl serde::de::Visitor<'_> for Names {
+            type Value = Key;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("a key")
+            }
+            fn visit_str<E>(self, key: &str) -> std::result::Result<Key, E> {
+                Ok(Key(["frames", "targets", "proposals", "flows", "c2w", "w2c"].into_iter().find(|&k| k == key)))
+            }
+        }
+        d.deserialize_str(Names)
+    }
+}
+
+impl<'de> serde::de::DeserializeSeed<'de> for Walk<'_> {
+    type Value = ();
+    fn deserialize<D: serde::Deserializer<'de>>(self, d: D) -> std::result::Result<(), D::Error> {
+        d.deserialize_any(self)
+    }
+}
+
+impl<'de> serde::de::Visitor<'de> for Walk<'_> {
+    type Value = ();
+    fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        f.write_str("any JSON value")
+    }
+    fn visit_bool<E>(self, _: bool) -> std::result::Result<(), E> {
+        Ok(())
+    }
+    fn visit_i64<E>(self, _: i64) -> std::result::Result<(), E> {
+        Ok(())
+    }
+    fn visit_u64<E>(self, _: u64) -> std::result::Result<(), E> {
+        Ok(())
+    }
+    fn visit_f64<E>(self, _: f64) -> std::result::Result<(), E> {
+        Ok(())
+    }
+    fn visit_str<E>(self, _: &str) -> std::result::Result<(), E> {
+        Ok(())
+    }
+    fn visit_unit<E>(self) -> std::result::Result<(), E> {
+        Ok(())
+    }
+    fn visit_map<A: serde::de::MapAccess<'de>>(self, mut map: A) -> std::result::Result<(), A::Error> {
+        while let Some(Key(key)) = map.next_key()? {
+            let at = match (self.at, key) {
+                (At::Request, Some("frames")) => At::List(List::Frames),
+                (At::Request, Some("targets")) => At::List(List::Targets),
+                (At::Request, Some("proposals")) => At::List(List::Proposals),
+                (At::Request, Some("flows")) => At::List(List::Flows),
+                (At::Frame(i), Some("c2w" | "w2c")) => At::Pose(i),
+                _ => At::Other,
+            };
+            map.next_value_seed(self.to(at))?;
+        }
+        Ok(())
+    }
+    fn visit_seq<A: serde::de::SeqAccess<'de>>(self, mut seq: A) -> std::result::Result<(), A::Error> {
+        let mut cap = match self.at {
+            At::List(list) => Some((self.limits.list_cap(list), self.limits.too_many(list))),
+            At::Pose(i) | At::PoseRow(i) => Some((4, bad_pose(i))),
+            _ => None,
+        };
+        let item = |n| match self.at {
+            At::List(List::Frames) => At::Frame(n),
+            At::Pose(i) => At::PoseRow(i),
+            _ => At::Other,
+        };
+        let mut n = 0;
+        while seq.next_element_seed(self.to(item(n)))?.is_some() {
+            n += 1;
+            if cap.as_ref().is_some_and(|(max, _)| n > *max)
+                && let Some((_, error)) = cap.take()
+            {
+                return Err(self.stop(error));
+            }
+        }
+        Ok(())
+    }
 }
 
 // ---------------------------------------------------------------------------------------
@@ -736,7 +874,7 @@ async fn estimate(State(state): State<Arc<AppState>>, query: std::result::Result
             .inference
             .run(deadline, move |engine, ctx| {
                 let parse = || {
-                    let mut input = estimate_input(parse_json(&body.json)?, &body.parts)?;
+                    let mut input = estimate_input(parse_json(&body.json, &limits)?, &body.parts)?;
                     if let (Some(t), Some(format)) = (query.target, query.format) {
                         if input.targets.is_none() {
                             input.targets = Some(vec![TargetRef::Index(t)]);
