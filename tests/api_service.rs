@@ -12,6 +12,7 @@ use std::time::{Duration, Instant};
 
 use api_support::*;
 use flowdepth::api::pb;
+use flowdepth::api::server::ServerConfig;
 use flowdepth::flow::builtin::{BuiltinFlow, Preset};
 use flowdepth::flow::{FlowEstimator, PosePrior};
 use flowdepth::grid::{FlowField, RgbImage};
@@ -254,6 +255,54 @@ async fn a_body_that_stops_arriving_loses_its_place_at_the_deadline() {
     server.stop().await;
 }
 
+/// A connection that sends its request's headers too slowly (a byte every 50 ms), or sends
+/// nothing, is closed at the header timeout; a kept-alive connection idle beyond it is
+/// closed too and the client opens another, and an HTTP/2 (gRPC) connection is not subject
+/// to it once it has started.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_connection_that_sends_its_headers_too_slowly_is_closed() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let config = ServerConfig { header_timeout: Duration::from_millis(500), ..test_config(None) };
+    let server = start_configured(None, test_limits(), config, true).await;
+    let mut grpc = server.grpc().await;
+    assert!(grpc.estimate(request_pb(&frames(48, 36, 3, 1))).await.is_ok());
+    assert_eq!(server.http.get(format!("{}/healthz", server.rest)).send().await.unwrap().status(), 200);
+    let addr = server.rest.trim_start_matches("http://").to_string();
+    let started = Instant::now();
+    let (mut slow_read, mut slow_write) = tokio::net::TcpStream::connect(&addr).await.unwrap().into_split();
+    let mut silent = tokio::net::TcpStream::connect(&addr).await.unwrap();
+    let dribble = tokio::spawn(async move {
+        let head = b"GET /healthz HTTP/1.1\r\nHost: flowdepth\r\nX-Slow: ";
+        for &b in head.iter().chain(std::iter::repeat(&b'a')) {
+            if slow_write.write_all(&[b]).await.is_err() || started.elapsed() > Duration::from_secs(10) {
+                return;
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    });
+    async fn until_closed(mut s: impl AsyncReadExt + Unpin, started: Instant) -> (Duration, String) {
+        let mut buf = [0u8; 1024];
+        let mut got = Vec::new();
+        loop {
+            match tokio::time::timeout(Duration::from_secs(10), s.read(&mut buf)).await.expect("closed within 10 s") {
+                Ok(0) | Err(_) => return (started.elapsed(), String::from_utf8_lossy(&got).to_string()),
+                Ok(n) => got.extend_from_slice(&buf[..n]),
+            }
+        }
+    }
+    let (silent, said) = until_closed(&mut silent, started).await;
+    assert!(silent >= Duration::from_millis(450) && silent < Duration::from_secs(5), "silent connection closed after {silent:?}");
+    assert!(!said.contains("200 OK"), "{said}");
+    let (slow, said) = until_closed(&mut slow_read, started).await;
+    assert!(slow >= Duration::from_millis(450) && slow < Duration::from_secs(5), "slow connection closed after {slow:?}");
+    assert!(!said.contains("200 OK"), "{said}");
+    dribble.await.unwrap();
+    // The pooled REST connection and the gRPC connection have been idle for over 0.5 s.
+    assert_eq!(server.http.get(format!("{}/healthz", server.rest)).send().await.unwrap().status(), 200);
+    assert!(grpc.estimate(request_pb(&frames(48, 36, 3, 1))).await.is_ok());
+    server.stop().await;
+}
+
 /// With no waiting room (`--queue 0`) a job is taken only by a worker already waiting for
 /// one; the warm-up, sent as the workers start, waits for them rather than failing and
 /// leaving the server never ready.
@@ -384,15 +433,10 @@ async fn metrics_openapi_docs_info_and_reflection() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn rest_and_grpc_on_split_ports() {
     use flowdepth::api::config::FlowBackend;
-    use flowdepth::api::server::{Server, ServerConfig};
+    use flowdepth::api::server::Server;
     use flowdepth::api::service::Engine;
     let engine = Engine::new(Box::new(BuiltinFlow::new(Preset::Fast)), FlowBackend::Builtin, Preset::Fast, flowdepth::fusion::Fusions::new(None), test_limits(), vec![]);
-    let config = ServerConfig {
-        listen: "127.0.0.1:0".parse().unwrap(),
-        grpc_listen: Some("127.0.0.1:0".parse().unwrap()),
-        auth_token: None,
-        drain_timeout: Duration::from_secs(5),
-    };
+    let config = ServerConfig { grpc_listen: Some("127.0.0.1:0".parse().unwrap()), drain_timeout: Duration::from_secs(5), ..test_config(None) };
     let server = Server::start(engine, config).await.unwrap();
     assert_ne!(server.rest_addr, server.grpc_addr);
     let t = TestServer { rest: format!("http://{}", server.rest_addr), grpc: format!("http://{}", server.grpc_addr), server: Some(server), http: reqwest::Client::new(), token: None };
@@ -439,7 +483,7 @@ fn every_serve_flag_is_also_an_env_var() {
     let cli = Cli::try_parse_from(["serve", "--queue", "4"]).unwrap();
     assert_eq!(cli.serve.limits().queue, 4, "a flag beats the env var");
     // Limits that would leave a server ready but unable to answer are refused at start.
-    for (flag, value, says) in [("--workers", "0", "must be at least 1"), ("--max-frames", "1", "must be at least 2"), ("--deadline-ms", "0", "must be at least 1"), ("--track-window-frames", "1", "must be at least 2"), ("--max-track-streams", "0", "must be at least 1")] {
+    for (flag, value, says) in [("--workers", "0", "must be at least 1"), ("--max-frames", "1", "must be at least 2"), ("--deadline-ms", "0", "must be at least 1"), ("--track-window-frames", "1", "must be at least 2"), ("--max-track-streams", "0", "must be at least 1"), ("--header-timeout-ms", "0", "must be at least 1")] {
         let e = Cli::try_parse_from(["serve", flag, value]).err().unwrap_or_else(|| panic!("{flag} {value} is accepted")).to_string();
         assert!(e.contains(flag) && e.contains(says), "{e}");
     }

@@ -91,6 +91,10 @@ pub struct ServeArgs {
     /// Log format on stderr.
     #[arg(long, env = "FLOWDEPTH_LOG_FORMAT", default_value = "text")]
     pub log_format: LogFormat,
+    /// How long a connection may take to send a request's headers, milliseconds (then it
+    /// is closed).
+    #[arg(long, env = "FLOWDEPTH_HEADER_TIMEOUT_MS", value_parser = at_least(1u64), default_value_t = 30_000)]
+    pub header_timeout_ms: u64,
     /// After SIGTERM/SIGINT: how long in-flight requests may take to finish, seconds.
     #[arg(long, env = "FLOWDEPTH_DRAIN_TIMEOUT_S", default_value_t = 30)]
     pub drain_timeout_s: u64,

@@ -6,6 +6,10 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
+use hyper_util::rt::{TokioExecutor, TokioIo, TokioTimer};
+use hyper_util::server::conn::auto;
+use hyper_util::server::graceful::GracefulShutdown;
+use hyper_util::service::TowerToHyperService;
 use tokio::net::TcpListener;
 use tokio::sync::{Semaphore, watch};
 use tonic_health::ServingStatus;
@@ -149,6 +153,8 @@ pub struct ServerConfig {
     pub grpc_listen: Option<SocketAddr>,
     pub auth_token: Option<String>,
     pub drain_timeout: Duration,
+    /// How long a connection may take to send a request's headers ([`serve_http`]).
+    pub header_timeout: Duration,
 }
 
 /// A running server.
@@ -157,7 +163,7 @@ pub struct Server {
     pub grpc_addr: SocketAddr,
     pub state: Arc<AppState>,
     stop: watch::Sender<bool>,
-    tasks: Vec<tokio::task::JoinHandle<std::io::Result<()>>>,
+    tasks: Vec<tokio::task::JoinHandle<()>>,
     drain_timeout: Duration,
 }
 
@@ -198,24 +204,22 @@ impl Server {
         let rest_router = rest::router(state.clone());
         let bind = |addr: SocketAddr| async move { TcpListener::bind(addr).await.map_err(|e| Error::Internal(format!("cannot listen on {addr}: {e}"))) };
         let (stop, stopped) = watch::channel(false);
-        let shutdown = |mut rx: watch::Receiver<bool>| async move {
-            let _ = rx.wait_for(|s| *s).await;
-        };
+        let serve = |listener, app| tokio::spawn(serve_http(listener, app, config.header_timeout, stopped.clone()));
         let mut tasks = Vec::new();
         let listener = bind(config.listen).await?;
         let rest_addr = listener.local_addr().map_err(|e| Error::Internal(e.to_string()))?;
         let grpc_addr = match config.grpc_listen {
             None => {
                 let app = rest_router.merge(grpc_router).fallback(rest::fallback);
-                tasks.push(tokio::spawn(axum::serve(listener, app).with_graceful_shutdown(shutdown(stopped.clone())).into_future()));
+                tasks.push(serve(listener, app));
                 rest_addr
             }
             Some(addr) => {
                 let grpc_listener = bind(addr).await?;
                 let grpc_addr = grpc_listener.local_addr().map_err(|e| Error::Internal(e.to_string()))?;
                 let (rest_router, grpc_router) = (rest_router.fallback(rest::fallback), grpc_router.fallback(rest::fallback));
-                tasks.push(tokio::spawn(axum::serve(listener, rest_router).with_graceful_shutdown(shutdown(stopped.clone())).into_future()));
-                tasks.push(tokio::spawn(axum::serve(grpc_listener, grpc_router).with_graceful_shutdown(shutdown(stopped.clone())).into_future()));
+                tasks.push(serve(listener, rest_router));
+                tasks.push(serve(grpc_listener, grpc_router));
                 grpc_addr
             }
         };
@@ -261,11 +265,7 @@ impl Server {
         let mut clean = true;
         for task in self.tasks {
             match tokio::time::timeout_at(deadline.into(), task).await {
-                Ok(Ok(Ok(()))) => {}
-                Ok(Ok(Err(e))) => {
-                    tracing::error!(error = %e, "server error while draining");
-                    clean = false;
-                }
+                Ok(Ok(())) => {}
                 Ok(Err(e)) => {
                     tracing::error!(error = %e, "server task failed");
                     clean = false;
@@ -281,6 +281,42 @@ impl Server {
         let workers_done = tokio::task::spawn_blocking(move || inference.shutdown(left)).await.unwrap_or(false);
         clean && workers_done
     }
+}
+
+/// Serves `app` (HTTP/1.1 and HTTP/2) on `listener` until `stopped` turns true, then lets
+/// the open connections finish. A connection must send each request's headers (and a new
+/// one its first bytes) within `header_timeout`, or it is closed: `axum::serve` gives hyper
+/// no timer, so hyper's header timeout never fired and a client sending its headers a byte
+/// at a time held its connection and buffers for ever.
+async fn serve_http(listener: TcpListener, app: axum::Router, header_timeout: Duration, mut stopped: watch::Receiver<bool>) {
+    let mut builder = auto::Builder::new(TokioExecutor::new());
+    builder.http1().timer(TokioTimer::new()).header_read_timeout(header_timeout);
+    let connections = GracefulShutdown::new();
+    loop {
+        let accepted = tokio::select! {
+            accepted = listener.accept() => accepted,
+            _ = stopped.wait_for(|s| *s) => break,
+        };
+        let stream = match accepted {
+            Ok((stream, _)) => stream,
+            Err(e) if matches!(e.kind(), std::io::ErrorKind::ConnectionAborted | std::io::ErrorKind::ConnectionReset | std::io::ErrorKind::ConnectionRefused) => continue,
+            // Such as too many open files: wait for some to close (as axum::serve does).
+            Err(e) => {
+                tracing::error!(error = %e, "accept failed");
+                tokio::time::sleep(Duration::from_secs(1)).await;
+                continue;
+            }
+        };
+        let connection = builder.serve_connection_with_upgrades(TokioIo::new(stream), TowerToHyperService::new(app.clone())).into_owned();
+        let connection = connections.watch(connection);
+        tokio::spawn(async move {
+            if let Err(e) = connection.await {
+                tracing::debug!(error = %e, "connection closed");
+            }
+        });
+    }
+    drop(listener);
+    connections.shutdown().await;
 }
 
 /// Resolves on SIGTERM or SIGINT.
@@ -336,6 +372,7 @@ pub fn serve(args: ServeArgs, threads: usize) -> Result<()> {
         grpc_listen: args.grpc_listen,
         auth_token: args.auth_token.clone(),
         drain_timeout: Duration::from_secs(args.drain_timeout_s),
+        header_timeout: Duration::from_millis(args.header_timeout_ms),
     };
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)

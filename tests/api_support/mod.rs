@@ -47,21 +47,32 @@ pub struct TestServer {
     pub token: Option<String>,
 }
 
-/// Starts a server with `flow` (default: the built-in `fast` flow) and classical fusion;
-/// waits until it is ready unless `wait` is false.
-pub async fn start_with(flow: Option<Box<dyn FlowEstimator>>, limits: Limits, token: Option<&str>, wait: bool) -> TestServer {
-    let flow = flow.unwrap_or_else(|| Box::new(BuiltinFlow::new(Preset::Fast)));
-    let engine = Engine::new(flow, FlowBackend::Builtin, Preset::Fast, Fusions::new(None), limits, vec![]);
-    let config = ServerConfig {
+/// One port on 127.0.0.1, `token` if any, a 10 s drain and the default 30 s header timeout.
+pub fn test_config(token: Option<&str>) -> ServerConfig {
+    ServerConfig {
         listen: "127.0.0.1:0".parse().unwrap(),
         grpc_listen: None,
         auth_token: token.map(String::from),
         drain_timeout: Duration::from_secs(10),
-    };
+        header_timeout: Duration::from_secs(30),
+    }
+}
+
+/// Starts a server with `flow` (default: the built-in `fast` flow) and classical fusion;
+/// waits until it is ready unless `wait` is false.
+pub async fn start_with(flow: Option<Box<dyn FlowEstimator>>, limits: Limits, token: Option<&str>, wait: bool) -> TestServer {
+    start_configured(flow, limits, test_config(token), wait).await
+}
+
+/// [`start_with`] with its own server configuration.
+pub async fn start_configured(flow: Option<Box<dyn FlowEstimator>>, limits: Limits, config: ServerConfig, wait: bool) -> TestServer {
+    let flow = flow.unwrap_or_else(|| Box::new(BuiltinFlow::new(Preset::Fast)));
+    let engine = Engine::new(flow, FlowBackend::Builtin, Preset::Fast, Fusions::new(None), limits, vec![]);
+    let token = config.auth_token.clone();
     let server = Server::start(engine, config).await.expect("server starts");
     let rest = format!("http://{}", server.rest_addr);
     let grpc = format!("http://{}", server.grpc_addr);
-    let t = TestServer { server: Some(server), rest, grpc, http: reqwest::Client::new(), token: token.map(String::from) };
+    let t = TestServer { server: Some(server), rest, grpc, http: reqwest::Client::new(), token };
     if wait {
         t.wait_ready().await;
     }
