@@ -307,6 +307,9 @@ async fn serve_http(listener: TcpListener, app: axum::Router, header_timeout: Du
                 continue;
             }
         };
+        // Small writes go out at once: with Nagle's algorithm a gRPC answer's last one
+        // could wait for the client's delayed ACK, about 40 ms (README "Load").
+        let _ = stream.set_nodelay(true);
         let connection = builder.serve_connection_with_upgrades(TokioIo::new(stream), TowerToHyperService::new(app.clone())).into_owned();
         let connection = connections.watch(connection);
         tokio::spawn(async move {
