@@ -291,6 +291,12 @@ impl Server {
 async fn serve_http(listener: TcpListener, app: axum::Router, header_timeout: Duration, mut stopped: watch::Receiver<bool>) {
     let mut builder = auto::Builder::new(TokioExecutor::new());
     builder.http1().timer(TokioTimer::new()).header_read_timeout(header_timeout);
+    // An HTTP/2 stream moves at most one flow-control window per round trip: with hyper's
+    // 1 MiB, a 32 MiB gRPC message took 1.8 s to arrive over a 50 ms round trip, with 8 MiB
+    // 0.36 s (`scripts/probe-grpc-upload`). The window is also what a client may send ahead
+    // of the server's reading: an Estimate's message is read at once, and a Track stream's
+    // next messages wait while its frame is computed.
+    builder.http2().initial_stream_window_size(8 << 20).initial_connection_window_size(16 << 20);
     let connections = GracefulShutdown::new();
     loop {
         let accepted = tokio::select! {
