@@ -145,8 +145,8 @@ impl Limits {
         match list {
             List::Frames => n,
             List::Targets => self.max_targets,
-            List::Proposals => n * crate::fusion::SLOTS,
-            List::Flows => n * (n - 1),
+            List::Proposals => n.saturating_mul(crate::fusion::SLOTS),
+            List::Flows => n.saturating_mul(n - 1),
         }
     }
 
