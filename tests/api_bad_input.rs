@@ -156,6 +156,10 @@ fn cases() -> Vec<Case> {
             "frames",
             "more than 6 frames in the request (a window holds at most 6 frames, --max-frames; counted before it is decoded)",
         ]),
+        // serde reads a struct from an array of its fields too: the count follows it there.
+        json_case("100000 empty frames, the request as an array", json!([vec![json!({"image": {}}); 100_000]]), 413, &["frames", "more than 6 frames in the request"]),
+        // The parser would buffer the whole value before refusing it.
+        json_case("a target of 100000 numbers", with(base(), |r| r["targets"] = json!([vec![0; 100_000]])), 400, &["targets[0]", "expected a frame index or a frame name"]),
         json_case("100000 targets", with(base(), |r| r["targets"] = json!(vec![0; 100_000])), 413, &["targets", "more than 4 targets in the request (--max-targets"]),
         json_case("50000 empty proposals", with(base(), |r| r["proposals"] = json!(vec![json!({"target": 1, "depth": {}}); 50_000])), 413, &["proposals", "more than 24 proposals in the request"]),
         json_case("40000 empty flows", with(base(), |r| r["flows"] = json!(vec![json!({"target": 1, "source": 0, "flow": {}}); 40_000])), 413, &["flows", "more than 30 flows in the request"]),

@@ -576,8 +576,11 @@ pub fn parse_json(bytes: &[u8], limits: &Limits) -> Result<EstimateRequestJson> 
 /// Walks the JSON request without building it and holds its top-level `frames`,
 /// `targets`, `proposals` and `flows` to [`Limits::list_cap`] and each frame's pose (`c2w`
 /// or `w2c`) to 4 rows of 4 numbers: `[],` is 3 bytes of JSON and 24 parsed, `{"image":{}},`
-/// 13 and some hundred. A body that is not JSON is left to the parser, which stops at the
-/// same place; the walk reads every value, so nothing after a bad one goes uncounted.
+/// 13 and some hundred. The request and a frame may also come as arrays of their fields
+/// (serde reads a struct from either), and a target must be a number or a string (the
+/// parser buffers a target's whole value before it refuses anything else). A body that is
+/// not JSON is left to the parser, which stops at the same place; the walk reads every
+/// value, so nothing after a bad one goes uncounted.
 fn check_lists(bytes: &[u8], limits: &Limits) -> Result<()> {
     let found = RefCell::new(None);
     let walk = Walk { at: At::Request, limits, found: &found };
@@ -590,6 +593,7 @@ fn check_lists(bytes: &[u8], limits: &Limits) -> Result<()> {
 enum At {
     Request,
     List(List),
+    Target(usize),
     Frame(usize),
     Pose(usize),
     PoseRow(usize),
@@ -610,10 +614,52 @@ impl Walk<'_> {
         Walk { at, ..self }
     }
 
+    /// Where the value of field `key` of the struct at `self.at` is.
+    fn field(self, key: Option<&str>) -> At {
+        match (self.at, key) {
+            (At::Request, Some("frames")) => At::List(List::Frames),
+            (At::Request, Some("targets")) => At::List(List::Targets),
+            (At::Request, Some("proposals")) => At::List(List::Proposals),
+            (At::Request, Some("flows")) => At::List(List::Flows),
+            (At::Frame(i), Some("c2w" | "w2c")) => At::Pose(i),
+            _ => At::Other,
+        }
+    }
+
+    /// A target given as an array or an object.
+    fn bad_target<E: serde::de::Error>(self) -> Option<E> {
+        match self.at {
+            At::Target(k) => Some(self.stop(Error::invalid(format!("targets[{k}]"), "expected a frame index or a frame name"))),
+            _ => None,
+        }
+    }
+
     fn stop<E: serde::de::Error>(self, error: Error) -> E {
         *self.found.borrow_mut() = Some(error);
         E::custom("stopped")
     }
+}
+
+/// The names of `T`'s fields in the order serde reads them from an array (what its derived
+/// `Deserialize` hands to `deserialize_struct`).
+fn struct_fields<T: serde::de::DeserializeOwned>() -> &'static [&'static str] {
+    struct Probe<'a>(&'a mut &'static [&'static str]);
+    impl<'de> serde::Deserializer<'de> for Probe<'_> {
+        type Error = serde::de::value::Error;
+        fn deserialize_any<V: serde::de::Visitor<'de>>(self, _: V) -> std::result::Result<V::Value, Self::Error> {
+            Err(serde::de::Error::custom("not a struct"))
+        }
+        fn deserialize_struct<V: serde::de::Visitor<'de>>(self, _: &'static str, fields: &'static [&'static str], _: V) -> std::result::Result<V::Value, Self::Error> {
+            *self.0 = fields;
+            Err(serde::de::Error::custom("fields read"))
+        }
+        serde::forward_to_deserialize_any! {
+            bool i8 i16 i32 i64 i128 u8 u16 u32 u64 u128 f32 f64 char str string bytes byte_buf option unit unit_struct newtype_struct seq tuple tuple_struct map enum identifier ignored_any
+        }
+    }
+    let mut fields: &'static [&'static str] = &[];
+    let _ = T::deserialize(Probe(&mut fields));
+    fields
 }
 
 /// The key of a map in [`Walk`], as one of the names it looks for.
@@ -666,16 +712,11 @@ impl<'de> serde::de::Visitor<'de> for Walk<'_> {
         Ok(())
     }
     fn visit_map<A: serde::de::MapAccess<'de>>(self, mut map: A) -> std::result::Result<(), A::Error> {
+        if let Some(e) = self.bad_target() {
+            return Err(e);
+        }
         while let Some(Key(key)) = map.next_key()? {
-            let at = match (self.at, key) {
-                (At::Request, Some("frames")) => At::List(List::Frames),
-                (At::Request, Some("targets")) => At::List(List::Targets),
-                (At::Request, Some("proposals")) => At::List(List::Proposals),
-                (At::Request, Some("flows")) => At::List(List::Flows),
-                (At::Frame(i), Some("c2w" | "w2c")) => At::Pose(i),
-                _ => At::Other,
-            };
-            map.next_value_seed(self.to(at))?;
+            map.next_value_seed(self.to(self.field(key)))?;
         }
         Ok(())
     }
@@ -685,8 +726,18 @@ impl<'de> serde::de::Visitor<'de> for Walk<'_> {
             At::Pose(i) | At::PoseRow(i) => Some((4, bad_pose(i))),
             _ => None,
         };
-        let item = |n| match self.at {
+        if let Some(e) = self.bad_target() {
+            return Err(e);
+        }
+        let fields = match self.at {
+            At::Request => struct_fields::<EstimateRequestJson>(),
+            At::Frame(_) => struct_fields::<FrameJson>(),
+            _ => &[],
+        };
+        let item = |n: usize| match self.at {
+            At::Request | At::Frame(_) => self.field(fields.get(n).copied()),
             At::List(List::Frames) => At::Frame(n),
+            At::List(List::Targets) => At::Target(n),
             At::Pose(i) => At::PoseRow(i),
             _ => At::Other,
         };
