@@ -25,6 +25,9 @@ pub enum Error {
     /// The request's deadline passed before its result was ready.
     #[error("deadline exceeded: {0}")]
     DeadlineExceeded(String),
+    /// Nobody waits for the result any more (the client went away): the computation stops.
+    #[error("cancelled: {0}")]
+    Cancelled(String),
     /// A missing or wrong credential.
     #[error("unauthenticated: {0}")]
     Unauthenticated(String),

@@ -273,7 +273,7 @@ fn estimate(
         Error::InvalidInput { field, message } if !field.starts_with("flow[") => Error::file(window_path, format!("{field}: {message}")),
         other => other,
     };
-    let request = pipeline::Request { frames: &window.frames, targets: window.targets.as_deref(), options: &window.options, external: &window.external, deadline: None };
+    let request = pipeline::Request { frames: &window.frames, targets: window.targets.as_deref(), options: &window.options, external: &window.external, stop: Default::default() };
     let results = pipeline::estimate(&request, flows, fusions).map_err(in_manifest)?;
     outputs::write_results(out, &window.frames, &results, &window.options, outputs)
 }

@@ -231,10 +231,37 @@ pub struct Request<'a> {
     pub options: &'a Options,
     /// External proposals by target frame index.
     pub external: &'a BTreeMap<usize, Vec<ExternalProposal>>,
-    /// Past it the estimate stops before its next two-view computation (flow, refinement,
-    /// proposal) with [`Error::DeadlineExceeded`] (the service's request deadline, so that a worker does
-    /// not go on computing an answer nobody waits for); `None`: no limit.
+    /// When the estimate stops computing.
+    pub stop: Stop<'a>,
+}
+
+/// When an estimate stops before its next two-view computation (flow, refinement,
+/// proposal) or fusion, so that a service worker does not go on computing an answer
+/// nobody waits for: past the request's deadline ([`Error::DeadlineExceeded`]) or once
+/// its caller has gone ([`Error::Cancelled`]). `Stop::default()`: never.
+#[derive(Clone, Copy, Default)]
+pub struct Stop<'a> {
     pub deadline: Option<Instant>,
+    /// True once nobody waits for the answer.
+    pub abandoned: Option<&'a (dyn Fn() -> bool + Sync)>,
+}
+
+impl Stop<'_> {
+    pub fn check(&self) -> Result<()> {
+        if self.abandoned.is_some_and(|gone| gone()) {
+            return Err(Error::Cancelled("nobody waits for the answer any more (the client went away)".into()));
+        }
+        match self.deadline {
+            Some(d) if Instant::now() >= d => Err(Error::DeadlineExceeded("the request's deadline passed while it was being computed".into())),
+            _ => Ok(()),
+        }
+    }
+}
+
+impl std::fmt::Debug for Stop<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Stop").field("deadline", &self.deadline).field("abandoned", &self.abandoned.map(|gone| gone())).finish()
+    }
 }
 
 /// Depth and confidence for one target frame.
@@ -370,16 +397,9 @@ pub fn estimate(request: &Request, flows: &dyn FlowProvider, fusions: &Fusions) 
     plan.into_iter()
         .map(|(target, sources)| {
             let external = request.external.get(&target).map_or(&[][..], Vec::as_slice);
-            estimate_target(request.frames, &poses, &centres, target, sources, external, request.options, request.deadline, flows, fusion)
+            estimate_target(request.frames, &poses, &centres, target, sources, external, request.options, request.stop, flows, fusion)
         })
         .collect()
-}
-
-fn check_deadline(deadline: Option<Instant>) -> Result<()> {
-    match deadline {
-        Some(d) if Instant::now() >= d => Err(Error::DeadlineExceeded("the request's deadline passed while it was being computed".into())),
-        _ => Ok(()),
-    }
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -391,7 +411,7 @@ fn estimate_target(
     sources: Sources,
     external: &[ExternalProposal],
     options: &Options,
-    deadline: Option<Instant>,
+    stop: Stop,
     flows: &dyn FlowProvider,
     fusion: &dyn Fusion,
 ) -> Result<TargetResult> {
@@ -410,7 +430,7 @@ fn estimate_target(
     let other_frames: Vec<usize> = pairs.iter().map(|&(s, _)| s).chain(scale_frames.iter().copied()).collect();
     let mut views: Vec<Result<SourceView>> = other_frames
         .par_iter()
-        .map(|&s| check_deadline(deadline).and_then(|()| two_view(frames, poses, target, s, options, sigma, flows)))
+        .map(|&s| stop.check().and_then(|()| two_view(frames, poses, target, s, options, sigma, flows)))
         .collect();
     let further = views.split_off(pairs.len());
     let views: Vec<SourceView> = views.into_iter().collect::<Result<_>>()?;
@@ -462,6 +482,7 @@ fn estimate_target(
     }
     let flow_count = slots.len();
     slots.extend(external.iter().map(ExternalProposal::to_slot));
+    stop.check()?;
     let clock = Instant::now();
     let (Proposal { depth, confidence }, scale_factor) = fuse_slots(fusion, &tf.image, &slots, flow_count, options.scale_from, poses_scale)?;
     timings.fusion_ms = ms_since(clock);

@@ -1,13 +1,13 @@
 //! The service's protections and plumbing: readiness and gRPC health until warm-up, panic
 //! isolation, overload (429 / RESOURCE_EXHAUSTED with Retry-After, also for clients still
-//! sending their bodies), deadlines (server and
-//! gRPC client), metrics, OpenAPI against the served routes, Swagger UI, Info,
+//! sending their bodies), deadlines (server and gRPC client), clients that go away,
+//! metrics, OpenAPI against the served routes, Swagger UI, Info,
 //! reflection, split ports.
 
 mod api_support;
 
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
 use api_support::*;
@@ -19,11 +19,12 @@ use flowdepth::grid::{FlowField, RgbImage};
 use serde_json::{Value, json};
 
 /// The built-in flow with test behaviour: panics on 40-pixel-wide images, sleeps
-/// `delay`, and waits for `gate` to open.
+/// `delay`, waits for `gate` to open, and counts its `calls`.
 struct TestFlow {
     inner: BuiltinFlow,
     delay: Duration,
     gate: Arc<AtomicBool>,
+    calls: Arc<AtomicUsize>,
 }
 
 impl FlowEstimator for TestFlow {
@@ -32,6 +33,7 @@ impl FlowEstimator for TestFlow {
     }
 
     fn estimate(&self, target: &RgbImage, source: &RgbImage, prior: Option<&PosePrior>) -> flowdepth::Result<FlowField> {
+        self.calls.fetch_add(1, Ordering::SeqCst);
         while !self.gate.load(Ordering::SeqCst) {
             std::thread::sleep(Duration::from_millis(5));
         }
@@ -43,9 +45,10 @@ impl FlowEstimator for TestFlow {
     }
 }
 
-fn test_flow(delay_ms: u64, open: bool) -> (Box<dyn FlowEstimator>, Arc<AtomicBool>) {
-    let gate = Arc::new(AtomicBool::new(open));
-    (Box::new(TestFlow { inner: BuiltinFlow::new(Preset::Fast), delay: Duration::from_millis(delay_ms), gate: gate.clone() }), gate)
+fn test_flow(delay_ms: u64, open: bool) -> (Box<dyn FlowEstimator>, Arc<AtomicBool>, Arc<AtomicUsize>) {
+    let (gate, calls) = (Arc::new(AtomicBool::new(open)), Arc::new(AtomicUsize::new(0)));
+    let flow = TestFlow { inner: BuiltinFlow::new(Preset::Fast), delay: Duration::from_millis(delay_ms), gate: gate.clone(), calls: calls.clone() };
+    (Box::new(flow), gate, calls)
 }
 
 fn small() -> Value {
@@ -63,7 +66,7 @@ async fn health(server: &TestServer, service: &str) -> i32 {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn not_ready_until_warm_up_then_serving() {
-    let (flow, gate) = test_flow(0, false);
+    let (flow, gate, _) = test_flow(0, false);
     let server = start_with(Some(flow), test_limits(), None, false).await;
     let r = server.http.get(format!("{}/readyz", server.rest)).send().await.unwrap();
     assert_eq!(r.status(), 503);
@@ -87,7 +90,7 @@ async fn not_ready_until_warm_up_then_serving() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_panic_fails_only_its_own_request() {
-    let (flow, _) = test_flow(0, true);
+    let (flow, ..) = test_flow(0, true);
     let server = start_with(Some(flow), test_limits(), None, true).await;
     let mut cursed = request_json(&frames(40, 30, 3, 2));
     cursed["targets"] = json!([2]);
@@ -109,7 +112,7 @@ async fn a_panic_fails_only_its_own_request() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn overload_is_a_fast_429_with_retry_after() {
-    let (flow, _) = test_flow(400, true);
+    let (flow, ..) = test_flow(400, true);
     let limits = flowdepth::api::Limits { workers: 1, queue: 1, ..test_limits() };
     let server = Arc::new(start_with(Some(flow), limits, None, true).await);
     let mut tasks = Vec::new();
@@ -321,7 +324,7 @@ async fn without_a_queue_the_server_still_warms_up() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn deadlines_give_504_and_deadline_exceeded() {
-    let (flow, _) = test_flow(700, true);
+    let (flow, ..) = test_flow(700, true);
     let limits = flowdepth::api::Limits { deadline: Duration::from_millis(300), ..test_limits() };
     // (The flow takes 700 ms: both deadlines pass first.)
     let server = start_with(Some(flow), limits, None, true).await;
@@ -352,6 +355,94 @@ async fn deadlines_give_504_and_deadline_exceeded() {
         metrics.contains(r#"flowdepth_request_duration_seconds_bucket{route="/flowdepth.v1.DepthService/Estimate",le="0.25"} 1"#),
         "{metrics}"
     );
+    server.stop().await;
+}
+
+/// Waits (up to 30 s) until the server's `/metrics` has the line `line`.
+async fn metric_line(server: &TestServer, line: &str) {
+    let started = Instant::now();
+    loop {
+        let metrics = server.http.get(format!("{}/metrics", server.rest)).send().await.unwrap().text().await.unwrap();
+        if metrics.lines().any(|l| l == line) {
+            return;
+        }
+        assert!(started.elapsed() < Duration::from_secs(30), "no line {line:?} in 30 s:\n{metrics}");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+}
+
+/// A request whose client goes away (a REST client's timeout closes the connection, a
+/// gRPC client's drop resets the stream) stops being computed at its next two-view
+/// computation: its worker starts no further flow and is free for the next request.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_request_whose_client_goes_away_stops_being_computed() {
+    let (flow, _, calls) = test_flow(300, true);
+    let server = start_with(Some(flow), flowdepth::api::Limits { workers: 1, ..test_limits() }, None, true).await;
+    let window = frames(48, 36, 6, 1);
+    let mut heavy = request_json(&window);
+    heavy["options"]["refine"] = json!(false);
+    let mut heavy_pb = request_pb(&window);
+    heavy_pb.options.get_or_insert_with(Default::default).refine = Some(false);
+    let before = calls.load(Ordering::SeqCst);
+    assert_eq!(server.post_json(&heavy).await.status(), 200);
+    let pairs = calls.load(Ordering::SeqCst) - before;
+    assert!(pairs >= 8, "the test needs many flows: {pairs}");
+    for (n, protocol) in [(1, "REST"), (2, "gRPC")] {
+        let before = calls.load(Ordering::SeqCst);
+        let give_up = Duration::from_millis(400);
+        if protocol == "REST" {
+            let r = server.post("/v1/estimate").json(&heavy).timeout(give_up).send().await;
+            assert!(r.as_ref().is_err_and(|e| e.is_timeout()), "{protocol}: {r:?}");
+        } else {
+            let mut grpc = server.grpc().await;
+            let r = tokio::time::timeout(give_up, grpc.estimate(heavy_pb.clone())).await;
+            assert!(r.is_err(), "{protocol}: {r:?}");
+        }
+        metric_line(&server, &format!("flowdepth_abandoned_total {n}")).await;
+        let computed = calls.load(Ordering::SeqCst) - before;
+        tokio::time::sleep(Duration::from_millis(700)).await;
+        assert_eq!(calls.load(Ordering::SeqCst) - before, computed, "{protocol}: flows went on after the request was counted abandoned");
+        assert!(computed < pairs, "{protocol}: {computed} of the request's {pairs} flows were computed after its client left");
+        assert_eq!(server.post_json(&small()).await.status(), 200, "{protocol}");
+    }
+    server.stop().await;
+}
+
+/// A Track stream whose client goes away while its frame waits for a worker ends at once:
+/// its place among `--max-track-streams` is free for the next stream, and the frame is
+/// dropped unrun when a worker comes to it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_track_stream_whose_client_goes_away_frees_its_place_at_once() {
+    let (flow, gate, calls) = test_flow(0, true);
+    let limits = flowdepth::api::Limits { workers: 1, max_track_streams: 1, ..test_limits() };
+    let server = start_with(Some(flow), limits, None, true).await;
+    // The one worker is held by a request whose flow waits at the closed gate.
+    gate.store(false, Ordering::SeqCst);
+    let before = calls.load(Ordering::SeqCst);
+    let busy = tokio::spawn({
+        let (http, url) = (server.http.clone(), format!("{}/v1/estimate", server.rest));
+        async move { http.post(url).json(&small()).send().await.unwrap().status() }
+    });
+    while calls.load(Ordering::SeqCst) == before {
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    // A stream's first frame waits in the queue; then its client goes away.
+    let (sender, receiver) = tokio::sync::mpsc::channel(4);
+    let mut grpc = server.grpc().await;
+    let open = grpc.track(server.request(tokio_stream::wrappers::ReceiverStream::new(receiver))).await.unwrap().into_inner();
+    sender.send(pb::TrackRequest { frame: Some(frame_pb(&frames(48, 36, 1, 1)[0])), options: Some(options_pb()) }).await.unwrap();
+    metric_line(&server, "flowdepth_queue_depth 1").await;
+    drop((open, sender));
+    // Its place is free while the worker is still held.
+    let started = Instant::now();
+    while let Err(e) = server.grpc().await.track(server.request(tokio_stream::iter(Vec::<pb::TrackRequest>::new()))).await {
+        assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e:?}");
+        assert!(started.elapsed() < Duration::from_secs(10), "the stream's place was not freed in 10 s");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    gate.store(true, Ordering::SeqCst);
+    assert_eq!(busy.await.unwrap(), 200);
+    metric_line(&server, "flowdepth_abandoned_total 1").await;
     server.stop().await;
 }
 

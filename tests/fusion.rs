@@ -14,7 +14,7 @@ use flowdepth::fusion::classical::ClassicalFusion;
 use flowdepth::fusion::onnx::{OnnxFusion, OnnxFusionOptions};
 use flowdepth::fusion::{Fusion, FusionMode, Fusions};
 use flowdepth::grid::{FlowField, Grid, ScalarMap};
-use flowdepth::pipeline::{ExternalProposal, Frame, MAX_SCALE_SOURCES, Options, Request, ScaleFrom, SourceResult, TargetResult, estimate, fuse_slots};
+use flowdepth::pipeline::{ExternalProposal, Frame, MAX_SCALE_SOURCES, Options, Request, ScaleFrom, SourceResult, Stop, TargetResult, estimate, fuse_slots};
 use flowdepth::scale::poses_weight;
 use flowdepth::proposal::Proposal;
 use flowdepth::refine::RefineOptions;
@@ -42,7 +42,7 @@ fn options(fusion: FusionMode) -> Options {
 
 fn run(frames: &[Frame], external: BTreeMap<usize, Vec<ExternalProposal>>, fusion: FusionMode) -> flowdepth::Result<Vec<TargetResult>> {
     let opts = options(fusion);
-    let request = Request { frames, targets: Some(&[2]), options: &opts, external: &external, deadline: None };
+    let request = Request { frames, targets: Some(&[2]), options: &opts, external: &external, stop: Default::default() };
     estimate(&request, &BuiltinFlow::new(Preset::Fast), &Fusions::new(None))
 }
 
@@ -95,7 +95,7 @@ fn two_sources_per_side_fill_four_slots_and_give_way_to_external_ones() {
     let opts = Options { sources_per_side: 2, ..options(FusionMode::None) };
     let estimate_with = |external: Vec<ExternalProposal>, opts: &Options| {
         let external = BTreeMap::from([(4, external)]);
-        let request = Request { frames: &frames, targets: Some(&[4]), options: opts, external: &external, deadline: None };
+        let request = Request { frames: &frames, targets: Some(&[4]), options: opts, external: &external, stop: Default::default() };
         estimate(&request, &BuiltinFlow::new(Preset::Fast), &Fusions::new(None))
     };
     let r = estimate_with(vec![], &opts).unwrap().remove(0);
@@ -141,7 +141,7 @@ fn a_target_s_proposals_are_brought_to_one_scale() {
     frames[4].c2w.translation.vector = c2 + 1.3 * (c4 - c2);
     let estimate_with = |align_scales: bool| {
         let opts = Options { refine_options: RefineOptions { align_scales, ..RefineOptions::default() }, ..options(FusionMode::None) };
-        let request = Request { frames: &frames, targets: Some(&[2]), options: &opts, external: &BTreeMap::new(), deadline: None };
+        let request = Request { frames: &frames, targets: Some(&[2]), options: &opts, external: &BTreeMap::new(), stop: Default::default() };
         estimate(&request, &BuiltinFlow::new(Preset::Fast), &Fusions::new(None)).unwrap().remove(0)
     };
     fn source(r: &TargetResult, i: usize) -> &SourceResult {
@@ -167,7 +167,7 @@ fn a_target_s_proposals_are_brought_to_one_scale() {
     assert!((used(&one, 4) / used(&one, 0) / true_ratio - 1.0).abs() < 0.03, "|t| ratio {} vs true {true_ratio}", used(&one, 4) / used(&one, 0));
     // Without refinement nothing is aligned.
     let opts = Options { refine: false, ..options(FusionMode::None) };
-    let request = Request { frames: &frames, targets: Some(&[2]), options: &opts, external: &BTreeMap::new(), deadline: None };
+    let request = Request { frames: &frames, targets: Some(&[2]), options: &opts, external: &BTreeMap::new(), stop: Default::default() };
     let r = estimate(&request, &BuiltinFlow::new(Preset::Fast), &Fusions::new(None)).unwrap().remove(0);
     assert!(r.sources.iter().all(|s| s.t_ts == s.t_ts_initial));
 }
@@ -211,7 +211,7 @@ fn smoothed_poses_undo_most_of_independent_pose_noise() {
     // The pipeline chooses and triangulates with the smoothed poses.
     let noisy = perturb_frames(&frames, target, &noise, true, &mut rng);
     let opts = Options { refine: false, pose_smoothing: 8, ..options(FusionMode::None) };
-    let request = Request { frames: &noisy, targets: Some(&[target]), options: &opts, external: &BTreeMap::new(), deadline: None };
+    let request = Request { frames: &noisy, targets: Some(&[target]), options: &opts, external: &BTreeMap::new(), stop: Default::default() };
     let r = estimate(&request, &BuiltinFlow::new(Preset::Fast), &Fusions::new(None)).unwrap().remove(0);
     let poses = opts.poses(&noisy);
     assert_eq!(r.sources.len(), 2);
@@ -235,7 +235,7 @@ fn further_frames_fit_the_poses_scale() {
         let noisy = perturb_frames(&frames, target, &noise, true, &mut rng);
         for (k, scale_sources) in [0, 8].into_iter().enumerate() {
             let opts = Options { scale_from: ScaleFrom::Poses, scale_sources, ..options(FusionMode::Classical) };
-            let request = Request { frames: &noisy, targets: Some(&[target]), options: &opts, external: &BTreeMap::new(), deadline: None };
+            let request = Request { frames: &noisy, targets: Some(&[target]), options: &opts, external: &BTreeMap::new(), stop: Default::default() };
             let r = estimate(&request, &BuiltinFlow::new(Preset::Fast), &Fusions::new(None)).unwrap().remove(0);
             let sources: Vec<usize> = r.sources.iter().map(|s| s.index).collect();
             assert_eq!(r.scale_sources.is_empty(), scale_sources == 0, "further frames {:?}", r.scale_sources);
@@ -273,7 +273,7 @@ fn sources_computed_at_once_give_the_one_thread_answer_and_the_first_error() {
     let (mut rng, frames, _) = video(5);
     let noisy = perturb_frames(&frames, VIDEO_TARGET, &BENCH_NOISE, true, &mut rng);
     let opts = Options { sources_per_side: 2, scale_from: ScaleFrom::Poses, scale_sources: 4, ..options(FusionMode::Classical) };
-    let request = Request { frames: &noisy, targets: Some(&[VIDEO_TARGET]), options: &opts, external: &BTreeMap::new(), deadline: None };
+    let request = Request { frames: &noisy, targets: Some(&[VIDEO_TARGET]), options: &opts, external: &BTreeMap::new(), stop: Default::default() };
     let on = |threads: usize| {
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
         pool.install(|| estimate(&request, &BuiltinFlow::new(Preset::Fast), &Fusions::new(None))).unwrap().remove(0)
@@ -312,27 +312,32 @@ impl FlowProvider for SlowFlows {
     }
 }
 
-/// Past the request's deadline the pipeline stops: no further two-view computation starts,
-/// and the answer is DeadlineExceeded.
+/// Past the request's deadline, or once nobody waits for the answer, the pipeline stops:
+/// no further two-view computation starts, and the answer is DeadlineExceeded or Cancelled.
 #[test]
-fn past_its_deadline_an_estimate_stops_computing() {
+fn past_its_deadline_or_abandoned_an_estimate_stops_computing() {
     let (frames, _) = room(6);
     let opts = options(FusionMode::Classical);
     let external = BTreeMap::new();
-    let all = |deadline| Request { frames: &frames, targets: None, options: &opts, external: &external, deadline };
-    let counted = |deadline| {
+    let counted = |stop: Stop| {
         let flows = SlowFlows(Default::default());
-        let r = estimate(&all(deadline), &flows, &Fusions::new(None));
+        let r = estimate(&Request { frames: &frames, targets: None, options: &opts, external: &external, stop }, &flows, &Fusions::new(None));
         (r, flows.0.into_inner())
     };
-    let (whole, pairs) = counted(None);
+    let (whole, pairs) = counted(Stop::default());
     assert!(whole.unwrap().len() >= 3 && pairs >= 4, "the test needs several targets: {pairs} pairs");
     let started = std::time::Instant::now();
-    let (cut, asked) = counted(Some(started + std::time::Duration::from_millis(150)));
+    let (cut, asked) = counted(Stop { deadline: Some(started + std::time::Duration::from_millis(150)), abandoned: None });
     assert!(matches!(cut, Err(Error::DeadlineExceeded(_))), "{cut:?}");
     assert!(asked < pairs, "{asked} of {pairs} flows were computed");
-    let (late, none) = counted(Some(started));
+    let (late, none) = counted(Stop { deadline: Some(started), abandoned: None });
     assert!(matches!(late, Err(Error::DeadlineExceeded(_))) && none == 0, "{late:?} after {none} flows");
+    // The caller goes away after 150 ms.
+    let started = std::time::Instant::now();
+    let gone = || started.elapsed() > std::time::Duration::from_millis(150);
+    let (cut, asked) = counted(Stop { deadline: None, abandoned: Some(&gone) });
+    assert!(matches!(cut, Err(Error::Cancelled(_))), "{cut:?}");
+    assert!(asked < pairs, "{asked} of {pairs} flows were computed");
 }
 
 /// What the test models compute from slot 0's depth `depth` (`w` x `h`) at network
@@ -545,7 +550,7 @@ fn fusions_pick_the_requested_mode() {
     let (frames, _) = room(3);
     let opts = Options { fusion: None, ..options(FusionMode::Onnx) };
     let external = BTreeMap::new();
-    let r = estimate(&Request { frames: &frames, targets: Some(&[2]), options: &opts, external: &external, deadline: None }, &BuiltinFlow::new(Preset::Fast), &fusions).unwrap();
+    let r = estimate(&Request { frames: &frames, targets: Some(&[2]), options: &opts, external: &external, stop: Default::default() }, &BuiltinFlow::new(Preset::Fast), &fusions).unwrap();
     assert_eq!(r[0].fusion, FusionMode::Onnx);
     assert!(r[0].depth.data.iter().all(|&d| d > 0.0), "the network output is dense");
 }
@@ -561,7 +566,7 @@ fn scale_from_poses_gives_the_fused_depth_the_proposals_scale() {
     let external = BTreeMap::from([(2, vec![ExternalProposal { depth: gt.clone(), confidence: None }])]);
     let run = |scale_from: ScaleFrom| {
         let opts = Options { scale_from, ..options(FusionMode::Onnx) };
-        estimate(&Request { frames: &frames, targets: Some(&[2]), options: &opts, external: &external, deadline: None }, &BuiltinFlow::new(Preset::Fast), &fusions).unwrap().remove(0)
+        estimate(&Request { frames: &frames, targets: Some(&[2]), options: &opts, external: &external, stop: Default::default() }, &BuiltinFlow::new(Preset::Fast), &fusions).unwrap().remove(0)
     };
     let own = run(ScaleFrom::Fusion);
     let poses = run(ScaleFrom::Poses);

@@ -9,6 +9,7 @@
 //! | `Unauthenticated` | 401 (+ `WWW-Authenticate: Bearer`) | UNAUTHENTICATED |
 //! | `Overloaded` | 429 (+ `Retry-After`) | RESOURCE_EXHAUSTED (+ `retry-after` metadata) |
 //! | `DeadlineExceeded` | 504 | DEADLINE_EXCEEDED |
+//! | `Cancelled` (the client went away: nobody reads it, metrics count it) | 499 | CANCELLED |
 //! | `Unavailable` (warming up, shutting down) | 503 | UNAVAILABLE |
 //! | `File`, `Internal` (a bug, a panic) | 500 | INTERNAL |
 
@@ -51,6 +52,8 @@ pub fn http_status(e: &Error) -> StatusCode {
         Error::Unauthenticated(_) => StatusCode::UNAUTHORIZED,
         Error::Overloaded { .. } => StatusCode::TOO_MANY_REQUESTS,
         Error::DeadlineExceeded(_) => StatusCode::GATEWAY_TIMEOUT,
+        // nginx's "client closed request"; no client reads it.
+        Error::Cancelled(_) => StatusCode::from_u16(499).expect("a valid status code"),
         Error::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
         Error::File { .. } | Error::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
     }
@@ -64,6 +67,7 @@ pub fn grpc_code(e: &Error) -> tonic::Code {
         Error::Unauthenticated(_) => tonic::Code::Unauthenticated,
         Error::Overloaded { .. } => tonic::Code::ResourceExhausted,
         Error::DeadlineExceeded(_) => tonic::Code::DeadlineExceeded,
+        Error::Cancelled(_) => tonic::Code::Cancelled,
         Error::Unavailable(_) => tonic::Code::Unavailable,
         Error::File { .. } | Error::Internal(_) => tonic::Code::Internal,
     }
@@ -158,6 +162,7 @@ mod tests {
             (Error::too_large("frames", "17 frames"), 413, tonic::Code::OutOfRange),
             (Error::Overloaded { message: "queue full".into(), retry_after_s: 2 }, 429, tonic::Code::ResourceExhausted),
             (Error::DeadlineExceeded("60 s".into()), 504, tonic::Code::DeadlineExceeded),
+            (Error::Cancelled("the client went away".into()), 499, tonic::Code::Cancelled),
             (Error::Unauthenticated("bad token".into()), 401, tonic::Code::Unauthenticated),
             (Error::Unavailable("warming up".into()), 503, tonic::Code::Unavailable),
             (Error::UnsupportedMediaType("text/plain".into()), 415, tonic::Code::InvalidArgument),

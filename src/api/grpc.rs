@@ -507,25 +507,30 @@ impl pb::depth_service_server::DepthService for GrpcApi {
                 let metrics = state.metrics.clone();
                 let frame = message.frame;
                 let job_name = name.clone();
-                let outcome = state
-                    .inference
-                    .run(deadline, move |engine, ctx| {
-                        let mut w = w.lock().unwrap_or_else(|p| p.into_inner());
-                        let input = frame_input(seq as usize, frame.unwrap_or_default()).map(|mut f| {
-                            f.name = Some(job_name.clone());
-                            f
-                        });
-                        let step = w.push(engine, seq, input, &metrics, ctx.deadline)?;
-                        let response = match step.outcome {
-                            TrackOutcome::Depth { result, encoded, names } => {
-                                let names: Vec<&str> = names.iter().map(String::as_str).collect();
-                                pb::track_response::Outcome::Result(target_result(&result, *encoded, &names))
-                            }
-                            TrackOutcome::Skip { kind, message } => pb::track_response::Outcome::Skip(skip(kind, message)),
-                        };
-                        Ok((response, step.window_frames, step.window_bytes))
-                    })
-                    .await;
+                let computed = state.inference.run(deadline, move |engine, ctx| {
+                    let mut w = w.lock().unwrap_or_else(|p| p.into_inner());
+                    let input = frame_input(seq as usize, frame.unwrap_or_default()).map(|mut f| {
+                        f.name = Some(job_name.clone());
+                        f
+                    });
+                    let step = w.push(engine, seq, input, &metrics, ctx.stop)?;
+                    let response = match step.outcome {
+                        TrackOutcome::Depth { result, encoded, names } => {
+                            let names: Vec<&str> = names.iter().map(String::as_str).collect();
+                            pb::track_response::Outcome::Result(target_result(&result, *encoded, &names))
+                        }
+                        TrackOutcome::Skip { kind, message } => pb::track_response::Outcome::Skip(skip(kind, message)),
+                    };
+                    Ok((response, step.window_frames, step.window_bytes))
+                });
+                let outcome = tokio::select! {
+                    outcome = computed => outcome,
+                    // The client went away: dropping the job's future stops its worker.
+                    () = tx.closed() => {
+                        code = tonic::Code::Cancelled;
+                        break;
+                    }
+                };
                 let (outcome, kind) = match outcome {
                     Ok((o, frames, bytes)) => {
                         held = (frames, bytes);

@@ -5,7 +5,8 @@
 //! - `flowdepth_request_duration_seconds{route}`;
 //! - `flowdepth_stage_seconds{stage}`: queue, decode, flow, refine, proposal, fusion, encode;
 //! - `flowdepth_queue_depth`, `flowdepth_in_flight`, `flowdepth_ready`,
-//!   `flowdepth_panics_total`, `flowdepth_track_frames_total{outcome}`.
+//!   `flowdepth_panics_total`, `flowdepth_abandoned_total`,
+//!   `flowdepth_track_frames_total{outcome}`.
 
 use std::time::Duration;
 
@@ -20,6 +21,7 @@ pub struct Metrics {
     pub in_flight: IntGauge,
     pub ready: IntGauge,
     pub panics: IntCounter,
+    pub abandoned: IntCounter,
     pub track_frames: IntCounterVec,
 }
 
@@ -43,6 +45,11 @@ impl Metrics {
         let in_flight = IntGauge::new("flowdepth_in_flight", "API requests being served").expect("valid metric");
         let ready = IntGauge::new("flowdepth_ready", "1 once warm-up is done, 0 while warming up or draining").expect("valid metric");
         let panics = IntCounter::new("flowdepth_panics_total", "Requests that panicked (answered INTERNAL)").expect("valid metric");
+        let abandoned = IntCounter::new(
+            "flowdepth_abandoned_total",
+            "Requests that nobody waited for any more (the client went away, or its deadline passed) before their computation ended: it stopped there",
+        )
+        .expect("valid metric");
         let track_frames = IntCounterVec::new(Opts::new("flowdepth_track_frames_total", "Track frames by outcome"), &["outcome"]).expect("valid metric");
         for c in [
             Box::new(requests.clone()) as Box<dyn prometheus::core::Collector>,
@@ -52,6 +59,7 @@ impl Metrics {
             Box::new(in_flight.clone()),
             Box::new(ready.clone()),
             Box::new(panics.clone()),
+            Box::new(abandoned.clone()),
             Box::new(track_frames.clone()),
         ] {
             registry.register(c).expect("unique metric");
@@ -59,7 +67,7 @@ impl Metrics {
         for stage in ["queue", "decode", "flow", "refine", "proposal", "fusion", "encode"] {
             stages.with_label_values(&[stage]);
         }
-        Metrics { registry, requests, duration, stages, queue_depth, in_flight, ready, panics, track_frames }
+        Metrics { registry, requests, duration, stages, queue_depth, in_flight, ready, panics, abandoned, track_frames }
     }
 
     pub fn observe_stage(&self, stage: &str, d: Duration) {

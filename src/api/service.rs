@@ -22,7 +22,7 @@ use crate::flow::FlowEstimator;
 use crate::flow::builtin::{BuiltinFlow, Preset};
 use crate::flow::supplied::SuppliedFlows;
 use crate::fusion::{FusionMode, Fusions};
-use crate::pipeline::{self, Request, TargetResult};
+use crate::pipeline::{self, Request, Stop, TargetResult};
 use crate::select::ScenePreset;
 
 /// What a worker runs requests with: the flows, the fusions and the limits.
@@ -73,7 +73,7 @@ impl Engine {
 
     /// Runs the pipeline on a decoded request: the client's flows where it sent them, the
     /// asked-for flow for the other pairs.
-    pub fn estimate(&self, prepared: &mut Prepared, deadline: Instant) -> Result<Vec<TargetResult>> {
+    pub fn estimate(&self, prepared: &mut Prepared, stop: Stop) -> Result<Vec<TargetResult>> {
         let estimator = self.flow_for(&prepared.flow)?;
         let flows = SuppliedFlows::new(std::mem::take(&mut prepared.supplied), estimator);
         let request = Request {
@@ -81,7 +81,7 @@ impl Engine {
             targets: prepared.targets.as_deref(),
             options: &prepared.options,
             external: &prepared.external,
-            deadline: Some(deadline),
+            stop,
         };
         let results = pipeline::estimate(&request, &flows, &self.fusions)?;
         // A flow the client sent for a pair the pipeline did not compute would be lost.
@@ -106,7 +106,7 @@ impl Engine {
         let (frames, _) = crate::eval::fusion_data::synthetic_sequence(&mut rng, ScenePreset::Indoor, 64, 48, 3);
         let options = pipeline::Options { scene: ScenePreset::Indoor, ..pipeline::Options::default() };
         let external = Default::default();
-        let request = Request { frames: &frames, targets: None, options: &options, external: &external, deadline: None };
+        let request = Request { frames: &frames, targets: None, options: &options, external: &external, stop: Default::default() };
         let results = pipeline::estimate(&request, &self.default_flow, &self.fusions)?;
         if results.is_empty() {
             return Err(Error::Internal("warm-up produced no result".into()));
@@ -120,12 +120,12 @@ impl Engine {
 }
 
 /// What a job learns when a worker picks it up.
-#[derive(Debug, Clone, Copy)]
-pub struct JobContext {
+#[derive(Clone, Copy)]
+pub struct JobContext<'a> {
     /// Time spent waiting in the queue, ms.
     pub queue_ms: f64,
-    /// The job's deadline: the pipeline stops computing past it.
-    pub deadline: Instant,
+    /// When the pipeline stops computing: the job's deadline, or its caller gone.
+    pub stop: Stop<'a>,
 }
 
 type Job = Box<dyn FnOnce(&Engine) + Send>;
@@ -194,7 +194,7 @@ impl Inference {
     pub async fn run<T, F>(&self, deadline: Instant, f: F) -> Result<T>
     where
         T: Send + 'static,
-        F: FnOnce(&Engine, JobContext) -> Result<T> + Send + 'static,
+        F: for<'a> FnOnce(&Engine, JobContext<'a>) -> Result<T> + Send + 'static,
     {
         let (tx, rx) = tokio::sync::oneshot::channel::<Result<T>>();
         let enqueued = Instant::now();
@@ -204,13 +204,15 @@ impl Inference {
             metrics.observe_stage("queue", waited);
             metrics.queue_depth.dec();
             // A closed channel: the caller gave up (its deadline passed or it went away).
-            let result = if tx.is_closed() {
+            let gone = || tx.is_closed();
+            let result = if gone() {
+                metrics.abandoned.inc();
                 None
             } else if Instant::now() >= deadline {
                 Some(Err(Error::DeadlineExceeded(format!("the request waited {:.0} ms in the queue, past its deadline", waited.as_secs_f64() * 1e3))))
             } else {
                 let started = Instant::now();
-                let ctx = JobContext { queue_ms: waited.as_secs_f64() * 1e3, deadline };
+                let ctx = JobContext { queue_ms: waited.as_secs_f64() * 1e3, stop: Stop { deadline: Some(deadline), abandoned: Some(&gone) } };
                 let r = catch_unwind(AssertUnwindSafe(|| f(engine, ctx))).unwrap_or_else(|panic| {
                     let what = panic
                         .downcast_ref::<&str>()
@@ -224,6 +226,9 @@ impl Inference {
                 let us = started.elapsed().as_micros() as u64;
                 let old = average_us.load(Ordering::Relaxed);
                 average_us.store((old * 7 + us) / 8, Ordering::Relaxed);
+                if matches!(r, Err(Error::Cancelled(_))) {
+                    metrics.abandoned.inc();
+                }
                 Some(r)
             };
             if let Some(r) = result {
@@ -322,7 +327,7 @@ pub fn estimate_job<R>(
     let mut prepared = prepare(parse()?, &engine.limits)?;
     timings.decode_ms = ms_since(started);
     metrics.observe_stage_ms("decode", timings.decode_ms);
-    let results = engine.estimate(&mut prepared, ctx.deadline)?;
+    let results = engine.estimate(&mut prepared, ctx.stop)?;
     timings.add_targets(&results);
     for (stage, ms) in [("flow", timings.flow_ms), ("refine", timings.refine_ms), ("proposal", timings.proposal_ms), ("fusion", timings.fusion_ms)] {
         metrics.observe_stage_ms(stage, ms);

@@ -10,7 +10,7 @@ use super::convert::{EncodedTarget, FlowChoice, FrameInput, OutputSpec, decode_f
 use super::metrics::Metrics;
 use super::service::Engine;
 use crate::error::{Error, Result};
-use crate::pipeline::{self, Frame, Options, Request, TargetResult};
+use crate::pipeline::{self, Frame, Options, Request, Stop, TargetResult};
 
 /// Why a frame got no depth.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -100,9 +100,9 @@ impl TrackWindow {
         }
     }
 
-    /// Adds frame number `sequence` of the stream and estimates its depth, by `deadline`,
+    /// Adds frame number `sequence` of the stream and estimates its depth until `stop`,
     /// when it has a source. Bad input is a skip; only a failure of the server is an error.
-    pub fn push(&mut self, engine: &Engine, sequence: u64, input: Result<FrameInput>, metrics: &Metrics, deadline: std::time::Instant) -> Result<TrackStep> {
+    pub fn push(&mut self, engine: &Engine, sequence: u64, input: Result<FrameInput>, metrics: &Metrics, stop: Stop) -> Result<TrackStep> {
         let started = std::time::Instant::now();
         let decoded = input.and_then(|f| decode_frame(sequence as usize, &f, None, &engine.limits));
         let frame = match decoded {
@@ -150,7 +150,7 @@ impl TrackWindow {
             Err(e) => return Ok(self.skip(SkipKind::InvalidFrame, e.to_string())),
         };
         let external = Default::default();
-        let request = Request { frames, targets: Some(&[target]), options: &self.options, external: &external, deadline: Some(deadline) };
+        let request = Request { frames, targets: Some(&[target]), options: &self.options, external: &external, stop };
         let mut results = match pipeline::estimate(&request, estimator, &engine.fusions) {
             Ok(r) => r,
             Err(e) => return self.skip_or_fail(e),

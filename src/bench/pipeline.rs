@@ -29,7 +29,7 @@ pub fn run<F: FlowEstimator>(flow: &F, fusions: &Fusions, runs: usize) -> Result
             let mut options = Options { scene: setting, min_baseline_m: Some(0.0), ..Options::default() };
             options.refine_options.align_scales = align_scales;
             let external = Default::default();
-            let request = Request { frames: &frames, targets: Some(&[1]), options: &options, external: &external, deadline: None };
+            let request = Request { frames: &frames, targets: Some(&[1]), options: &options, external: &external, stop: Default::default() };
             estimate(&request, flow, fusions)?; // warm-up
             let timings: Vec<Timings> = (0..runs).map(|_| estimate(&request, flow, fusions).map(|mut r| r.remove(0).timings)).collect::<Result<_>>()?;
             let m = |f: fn(&Timings) -> f64| median(&timings.iter().map(f).collect::<Vec<_>>());

@@ -169,7 +169,7 @@ pub(crate) fn estimate_one(
         return Ok(None);
     }
     let external = BTreeMap::from([(t, external)]);
-    let request = Request { frames, targets: Some(&[t]), options, external: &external, deadline: None };
+    let request = Request { frames, targets: Some(&[t]), options, external: &external, stop: Default::default() };
     Ok(Some(estimate(&request, flows, fusions)?.remove(0)))
 }
 

@@ -479,7 +479,7 @@ impl Runner<'_> {
         let clock = Instant::now();
         let external = BTreeMap::new();
         let options = Options { pose_smoothing: 0, ..config.options };
-        let request = Request { frames: &window, targets: Some(&[target_in_window]), options: &options, external: &external, deadline: None };
+        let request = Request { frames: &window, targets: Some(&[target_in_window]), options: &options, external: &external, stop: Default::default() };
         let result = pipeline::estimate(&request, self.flows, self.fusions)?.remove(0);
         row.timing_ms.pipeline = ms_since(clock);
         let t = result.timings;
