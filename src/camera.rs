@@ -16,6 +16,12 @@ pub type Pose = IsometryMatrix3<f64>;
 /// store rotations to a few decimals (7-Scenes: 1.8e-4); they are projected onto SO(3).
 pub const ROTATION_TOLERANCE: f64 = 1e-3;
 
+/// The farthest a camera may be from the world origin along each axis, metres (10 million
+/// km: ECEF or UTM coordinates are well inside). float64 rounds a position there to about 1e-6 m, a small
+/// part of any baseline; at 1e15 m a 0.15 m baseline already came out 17% wrong, and
+/// at 1e308 m the baseline overflowed to infinity and the depth to NaN.
+pub const MAX_POSITION_M: f64 = 1e10;
+
 /// Narrowest and widest angle of view, in degrees, that a frame's intrinsics may give
 /// across its width (from fx) and its height (from fy). Outside them the numbers are not
 /// a pinhole camera's in pixels: normalised intrinsics (fx ~ 0.6) or a focal length in
@@ -109,8 +115,10 @@ pub enum PoseConvention {
 }
 
 /// Builds a pose from a 4x4 row-major matrix, checking every entry is finite, the last row
-/// is [0, 0, 0, 1] and the rotation is orthonormal with determinant +1 (within
-/// [`ROTATION_TOLERANCE`]); `field` names the matrix in errors.
+/// is [0, 0, 0, 1], the rotation is orthonormal with determinant +1 (within
+/// [`ROTATION_TOLERANCE`]) and each coordinate of the translation within
+/// [`MAX_POSITION_M`] (in either convention the camera's distance from the origin is the
+/// translation's length); `field` names the matrix in errors.
 pub fn pose_from_rows(rows: &[[f64; 4]; 4], field: &str) -> Result<Pose> {
     for (r, row) in rows.iter().enumerate() {
         for (c, v) in row.iter().enumerate() {
@@ -143,6 +151,16 @@ pub fn pose_from_rows(rows: &[[f64; 4]; 4], field: &str) -> Result<Pose> {
         Rotation3::from_matrix_unchecked(m)
     };
     let t = Translation3::new(rows[0][3], rows[1][3], rows[2][3]);
+    let farthest = t.vector.amax();
+    if farthest > MAX_POSITION_M {
+        return Err(Error::invalid(
+            field,
+            format!(
+                "the camera is {farthest:.3e} m from the world origin along an axis, beyond the {MAX_POSITION_M:e} m flowdepth takes \
+                 (float64 would round its position by more than a baseline's precision): give the poses relative to a nearby origin"
+            ),
+        ));
+    }
     Ok(Pose::from_parts(t, rotation))
 }
 
@@ -231,6 +249,15 @@ mod tests {
         let mut r = rows(&Pose::identity());
         r[3][0] = 1.0;
         assert!(pose_from_rows(&r, "p").unwrap_err().to_string().contains("last row"));
+        // ECEF-sized positions are taken, and positions up to MAX_POSITION_M; beyond, not.
+        let mut r = rows(&Pose::identity());
+        r[0][3] = 6.4e6;
+        pose_from_rows(&r, "p").unwrap();
+        (r[0][3], r[1][3], r[2][3]) = (MAX_POSITION_M, -MAX_POSITION_M, MAX_POSITION_M);
+        pose_from_rows(&r, "p").unwrap();
+        r[1][3] = -MAX_POSITION_M * (1.0 + 1e-12);
+        let e = pose_from_rows(&r, "frames[2].c2w").unwrap_err().to_string();
+        assert!(e.starts_with("frames[2].c2w: the camera is 1.000e10 m from the world origin along an axis, beyond the 1e10 m"), "{e}");
         let k = Intrinsics { fx: 0.0, fy: 1.0, cx: 0.0, cy: 0.0 };
         assert_eq!(k.validate("frames[1].intrinsics").unwrap_err().to_string(), "frames[1].intrinsics.fx: focal length must be positive, got 0");
     }

@@ -492,7 +492,8 @@ fn estimate_target(
 
 /// Fuses a target's `slots` (the first `flow_count` of them flow proposals) and gives the
 /// fused depth the scale `scale_from` says (`poses_scale`: the fit, where there is one);
-/// returns the factor applied.
+/// returns the factor applied. A depth that is not finite and >= 0, or a confidence
+/// outside [0, 1], is [`Error::Internal`].
 ///
 /// Where no slot has a pixel with confidence > 0 (every source's proposal came out empty
 /// and no external proposal was sent), the network's depth is its guess from the image
@@ -516,6 +517,17 @@ pub fn fuse_slots(fusion: &dyn Fusion, image: &RgbImage, slots: &[Proposal], flo
     if let Some(factor) = scale_factor {
         let factor = factor as f32;
         fused.depth.data.iter_mut().for_each(|d| *d *= factor);
+    }
+    // The last check: a number that overflowed on the way is an error, never an answer.
+    let (depth, confidence) = (&fused.depth.data, &fused.confidence.data);
+    if let Some(i) = depth.iter().zip(confidence).position(|(&d, c)| !(d.is_finite() && d >= 0.0 && (0.0..=1.0).contains(c))) {
+        return Err(Error::Internal(format!(
+            "the fused depth {} with confidence {} at row {}, column {} is out of range (a number overflowed on the way)",
+            depth[i],
+            confidence[i],
+            i / fused.depth.width,
+            i % fused.depth.width
+        )));
     }
     Ok((fused, scale_factor))
 }
@@ -567,8 +579,14 @@ fn two_view(frames: &[Frame], poses: &[Pose], target: usize, source: usize, opti
     Ok(SourceView { proposal, t_ts_initial, t_ts, refinement, timings })
 }
 
-/// External proposals must have the target's size, depths finite and >= 0, confidences
-/// in [0, 1].
+/// The largest depth an external proposal may hold, metres: nothing in a frame is farther
+/// in depth; a larger value is another unit, an inverse depth or a "no depth" sentinel
+/// (which is 0 here). An external 3.4e38 m, scaled by the poses' fit, overflowed the
+/// fused depth to infinity.
+pub const MAX_EXTERNAL_DEPTH_M: f32 = 1e6;
+
+/// External proposals must have the target's size, depths in 0-[`MAX_EXTERNAL_DEPTH_M`],
+/// confidences in [0, 1].
 fn check_external(frames: &[Frame], target: usize, proposals: &[ExternalProposal]) -> Result<()> {
     let Some(tf) = frames.get(target) else {
         return Err(Error::invalid("proposals", format!("external proposals for frame {target}, but the window has {} frames", frames.len())));
@@ -583,9 +601,9 @@ fn check_external(frames: &[Frame], target: usize, proposals: &[ExternalProposal
                     format!("is {}x{} but frame '{}' is {}x{}", map.width, map.height, tf.name, tf.image.width, tf.image.height),
                 ));
             }
-            let bad = |v: f32| if what == "depth" { !(v.is_finite() && v >= 0.0) } else { !(0.0..=1.0).contains(&v) };
-            if let Some(i) = map.data.iter().position(|&v| bad(v)) {
-                let want = if what == "depth" { "a finite depth >= 0 (0 = no depth)" } else { "a confidence in [0, 1]" };
+            let range = if what == "depth" { 0.0..=MAX_EXTERNAL_DEPTH_M } else { 0.0..=1.0 };
+            if let Some(i) = map.data.iter().position(|v| !range.contains(v)) {
+                let want = if what == "depth" { "a depth in 0-1e6 m (0 = no depth)" } else { "a confidence in [0, 1]" };
                 return Err(Error::invalid(
                     format!("{field}.{what}"),
                     format!("{} at row {}, column {} is not {want}", map.data[i], i / map.width, i % map.width),

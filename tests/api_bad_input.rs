@@ -131,6 +131,8 @@ fn cases() -> Vec<Case> {
         json_case("reflection instead of rotation", with(base(), |r| {
             r["frames"][1]["c2w"] = json!([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, -1, 0], [0, 0, 0, 1]]);
         }), 400, &["frames[1].pose", "determinant"]),
+        // The baseline overflowed to infinity: the depth came back NaN, with confidence 1 under fusion none.
+        json_case("camera far beyond any world", with(base(), |r| r["frames"][2]["c2w"][0][3] = json!(1e308)), 400, &["frames[2].pose", "the camera is 1.000e308 m from the world origin along an axis"]),
         json_case("pose last row", with(base(), |r| r["frames"][2]["c2w"][3][0] = json!(1.0)), 400, &["frames[2].pose[3]", "last row"]),
         json_case("zero focal length", with(base(), |r| r["frames"][0]["intrinsics"]["fx"] = json!(0.0)), 400, &["frames[0].intrinsics.fx", "focal length must be positive"]),
         json_case("negative focal length", with(base(), |r| r["frames"][2]["intrinsics"]["fy"] = json!(-100.0)), 400, &["frames[2].intrinsics.fy", "focal length must be positive"]),
@@ -192,7 +194,15 @@ fn cases() -> Vec<Case> {
             let mut d = vec![2.0f32; w * h];
             d[w + 3] = -1.0;
             r["proposals"] = json!([{"target": 2, "depth": {"data": f32_b64(&d), "width": w, "height": h}}]);
-        }), 400, &["frames[2].proposals[0].depth", "-1 at row 1, column 3 is not a finite depth >= 0"]),
+        }), 400, &["frames[2].proposals[0].depth", "-1 at row 1, column 3 is not a depth in 0-1e6 m (0 = no depth)"]),
+        // Scaled by the poses' fit (scale_from poses), 3.4e38 m overflowed the fused depth to infinity.
+        json_case("depth beyond any scene in a proposal", with(base(), |r| {
+            r["targets"] = json!([2]);
+            r["options"]["scale_from"] = json!("poses");
+            let mut d = vec![2.0f32; w * h];
+            d[2 * w] = 3.4e38;
+            r["proposals"] = json!([{"target": 2, "depth": {"data": f32_b64(&d), "width": w, "height": h}}]);
+        }), 400, &["frames[2].proposals[0].depth", "at row 2, column 0 is not a depth in 0-1e6 m (0 = no depth)"]),
         json_case("confidence above 1", with(base(), |r| {
             r["targets"] = json!([0]);
             r["proposals"] = json!([{"target": 0, "depth": {"data": f32_b64(&vec![2.0; w * h]), "width": w, "height": h},

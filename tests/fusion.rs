@@ -72,8 +72,10 @@ fn bad_external_proposals_are_clear_errors() {
     let (frames, gt) = room(2);
     let cases: Vec<(ExternalProposal, &str)> = vec![
         (ExternalProposal { depth: Grid::filled(10, 10, 1.0), confidence: None }, "frames[2].proposals[0].depth: is 10x10 but frame '002' is 320x240"),
-        (ExternalProposal { depth: Grid::filled(320, 240, -1.0), confidence: None }, "frames[2].proposals[0].depth: -1 at row 0, column 0 is not a finite depth >= 0"),
-        (ExternalProposal { depth: Grid::filled(320, 240, f32::NAN), confidence: None }, "is not a finite depth"),
+        (ExternalProposal { depth: Grid::filled(320, 240, -1.0), confidence: None }, "frames[2].proposals[0].depth: -1 at row 0, column 0 is not a depth in 0-1e6 m (0 = no depth)"),
+        (ExternalProposal { depth: Grid::filled(320, 240, f32::NAN), confidence: None }, "NaN at row 0, column 0 is not a depth in 0-1e6 m"),
+        (ExternalProposal { depth: Grid::filled(320, 240, f32::INFINITY), confidence: None }, "inf at row 0, column 0 is not a depth in 0-1e6 m"),
+        (ExternalProposal { depth: Grid::filled(320, 240, 3.4e38), confidence: None }, "340000000000000000000000000000000000000 at row 0, column 0 is not a depth in 0-1e6 m"),
         (ExternalProposal { depth: gt.clone(), confidence: Some(Grid::filled(320, 240, 1.5)) }, "frames[2].proposals[0].confidence: 1.5 at row 0, column 0 is not a confidence in [0, 1]"),
         (ExternalProposal { depth: gt.clone(), confidence: Some(Grid::filled(32, 24, 0.5)) }, "frames[2].proposals[0].confidence: is 32x24"),
     ];
@@ -445,6 +447,37 @@ fn onnx_fusion_feeds_ln_s_to_models_that_take_it() {
     }
     // Without proposals s = 1 and ln s = 0: depth 1.
     assert!(net.fuse(&image, &[]).unwrap().depth.data.iter().all(|&d| (d - 1.0).abs() < 1e-6));
+}
+
+/// A fusion that gives back what it is told to: the slot's depth times `factor`.
+struct Scaled(f32);
+
+impl Fusion for Scaled {
+    fn mode(&self) -> FusionMode {
+        FusionMode::Classical
+    }
+
+    fn fuse(&self, _: &flowdepth::grid::RgbImage, slots: &[Proposal]) -> flowdepth::Result<Proposal> {
+        let mut p = slots[0].clone();
+        p.depth.data.iter_mut().for_each(|d| *d *= self.0);
+        Ok(p)
+    }
+}
+
+/// A depth that overflowed, in the fusion or in the poses' scale factor after it, is an
+/// internal error naming the pixel, never an answer.
+#[test]
+fn a_fused_depth_that_is_not_finite_is_an_error() {
+    let (w, h) = (5, 4);
+    let image = Grid::filled(w, h, [10u8, 20, 30]);
+    let slot = Proposal { depth: Grid::filled(w, h, 3e38), confidence: Grid::filled(w, h, 0.9) };
+    let (fused, _) = fuse_slots(&Scaled(1.0), &image, std::slice::from_ref(&slot), 1, ScaleFrom::Fusion, None).unwrap();
+    assert_eq!(fused.depth, slot.depth);
+    for factor in [10.0, f32::NAN] {
+        let e = fuse_slots(&Scaled(factor), &image, std::slice::from_ref(&slot), 1, ScaleFrom::Fusion, None).unwrap_err();
+        assert!(matches!(e, Error::Internal(_)), "{e}");
+        assert!(e.to_string().contains("at row 0, column 0 is out of range (a number overflowed on the way)"), "{e}");
+    }
 }
 
 #[test]

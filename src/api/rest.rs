@@ -130,7 +130,8 @@ pub struct FrameJson {
     pub image: ImageJson,
     #[serde(default)]
     pub intrinsics: Option<IntrinsicsJson>,
-    /// Camera-to-world pose (X_world = T X_cam).
+    /// Camera-to-world pose (X_world = T X_cam); each translation coordinate within
+    /// +-1e10 m.
     #[serde(default)]
     pub c2w: Option<Vec<Vec<f64>>>,
     /// World-to-camera pose, instead of c2w.
@@ -209,6 +210,7 @@ pub struct FlowFieldJson {
 pub struct ProposalJson {
     /// Frame index of the target.
     pub target: usize,
+    /// Depths in 0-1e6 m (0 = no depth).
     pub depth: MapJson,
     /// Default: 0.5 where the depth is > 0.
     #[serde(default)]
