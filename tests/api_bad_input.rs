@@ -347,6 +347,10 @@ fn cases() -> Vec<Case> {
         Case { name: "file of a frame that is not a target", send: Send::Query("?target=2&format=npy", with(base(), |r| r["targets"] = json!([0]))), want: 400, grpc: None, says: &["target", "frame 2 is not among the request's targets"] },
         // gRPC: the same validation, and what only protobuf can carry.
         grpc_case("gRPC: NaN in a pose", with_pb(base_pb(), |r| r.frames[0].pose.as_mut().unwrap().matrix[3] = f64::NAN), bad, &["frames[0].pose[0][3]", "NaN is not a finite number"]),
+        grpc_case("gRPC: world-to-camera pose of a camera far beyond any world", with_pb(base_pb(), |r| {
+            let pose = r.frames[1].pose.as_mut().unwrap();
+            (pose.matrix[7], pose.convention) = (-2e10, pb::PoseConvention::WorldToCamera as i32);
+        }), bad, &["frames[1].pose", "the camera is 2.000e10 m from the world origin along an axis"]),
         grpc_case("gRPC: infinite focal length", with_pb(base_pb(), |r| r.frames[1].intrinsics.as_mut().unwrap().fx = f64::INFINITY), bad, &["frames[1].intrinsics.fx", "inf is not a finite number"]),
         grpc_case("gRPC: NaN sigma", with_pb(base_pb(), |r| r.options.as_mut().unwrap().sigma = Some(f64::NAN)), bad, &["options.sigma", "NaN"]),
         grpc_case("gRPC: no sources per side", with_pb(base_pb(), |r| r.options.as_mut().unwrap().sources_per_side = Some(0)), bad, &["options.sources_per_side", "must be 1 or 2, got 0"]),
