@@ -132,14 +132,18 @@ pub enum List {
     Targets,
     Proposals,
     Flows,
+    /// The parts of a multipart REST body.
+    Parts,
 }
 
 impl Limits {
     /// The most entries a valid request has in `list`: `max_frames` frames, `max_targets`
     /// targets, `SLOTS` external proposals per frame, one client flow per ordered pair of
-    /// frames. An entry takes a few bytes on the wire or in JSON (`{"image":{}},`, `0,`)
-    /// and some hundred decoded, so a request within the byte limit could decode to
-    /// gigabytes: the front ends count these lists before decoding a request.
+    /// frames, and as multipart parts the request and one part for each of those that
+    /// can refer to one (an image, a proposal's depth and confidence, a flow). An entry
+    /// takes a few bytes on the wire or in JSON (`{"image":{}},`, `0,`) and some hundred
+    /// decoded, so a request within the byte limit could decode to gigabytes: the front
+    /// ends count these lists before decoding a request.
     pub fn list_cap(&self, list: List) -> usize {
         let n = self.max_frames;
         match list {
@@ -147,18 +151,21 @@ impl Limits {
             List::Targets => self.max_targets,
             List::Proposals => n.saturating_mul(crate::fusion::SLOTS),
             List::Flows => n.saturating_mul(n - 1),
+            List::Parts => [List::Frames, List::Proposals, List::Proposals, List::Flows].iter().fold(1, |a, &l| self.list_cap(l).saturating_add(a)),
         }
     }
 
     /// The error for a request with more than [`Limits::list_cap`] entries in `list`.
     pub fn too_many(&self, list: List) -> crate::Error {
-        let (name, why) = match list {
-            List::Frames => ("frames", format!("a window holds at most {} frames, --max-frames", self.max_frames)),
-            List::Targets => ("targets", "--max-targets".to_string()),
-            List::Proposals => ("proposals", format!("at most {} per frame of a window of at most {} frames, --max-frames", crate::fusion::SLOTS, self.max_frames)),
-            List::Flows => ("flows", format!("one per ordered pair of a window of at most {} frames, --max-frames", self.max_frames)),
+        let frames = |why: &str| format!("{why} of a window of at most {} frames, --max-frames", self.max_frames);
+        let (field, noun, why) = match list {
+            List::Frames => ("frames", "frames", format!("a window holds at most {} frames, --max-frames", self.max_frames)),
+            List::Targets => ("targets", "targets", "--max-targets".to_string()),
+            List::Proposals => ("proposals", "proposals", frames(&format!("at most {} per frame", crate::fusion::SLOTS))),
+            List::Flows => ("flows", "flows", frames("one per ordered pair")),
+            List::Parts => ("body", "multipart parts", frames("the request and one for each image, proposal depth and confidence, and flow")),
         };
-        crate::Error::too_large(name, format!("more than {} {name} in the request ({why}; counted before it is decoded)", self.list_cap(list)))
+        crate::Error::too_large(field, format!("more than {} {noun} in the request ({why}; counted before it is decoded)", self.list_cap(list)))
     }
 }
 

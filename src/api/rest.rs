@@ -5,11 +5,11 @@
 
 use std::cell::RefCell;
 use std::collections::{HashMap, HashSet};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use axum::Json;
-use axum::body::Bytes;
+use axum::body::{BodyDataStream, Bytes};
 use axum::extract::rejection::QueryRejection;
 use axum::extract::{DefaultBodyLimit, FromRequest, MatchedPath, Multipart, Query, Request, State};
 use axum::http::{HeaderValue, StatusCode, header};
@@ -820,9 +820,8 @@ fn body_error(status: StatusCode, text: String, limit: usize) -> Error {
 /// Reads and drops up to `cap` bytes of a body that will not be used, for at most 5 s,
 /// before the error answer: a client still sending it then reads the answer instead of a
 /// connection reset (a "lingering close"; beyond the cap the connection closes anyway).
-async fn drain(body: axum::body::Body, cap: usize) {
+async fn drain(mut stream: BodyDataStream, cap: usize) {
     use tokio_stream::StreamExt;
-    let mut stream = body.into_data_stream();
     let _ = tokio::time::timeout(std::time::Duration::from_secs(5), async {
         let mut seen = 0;
         while seen < cap {
@@ -835,12 +834,27 @@ async fn drain(body: axum::body::Body, cap: usize) {
     .await;
 }
 
-async fn read_body(request: Request, limit: usize) -> Result<RestBody> {
+/// A body's stream shared with whoever may take it back ([`read_body`]'s drain).
+struct Rest(Arc<Mutex<Option<BodyDataStream>>>);
+
+impl tokio_stream::Stream for Rest {
+    type Item = std::result::Result<Bytes, axum::Error>;
+
+    fn poll_next(self: std::pin::Pin<&mut Self>, cx: &mut std::task::Context<'_>) -> std::task::Poll<Option<Self::Item>> {
+        match self.0.lock().unwrap_or_else(|p| p.into_inner()).as_mut() {
+            Some(stream) => std::pin::Pin::new(stream).poll_next(cx),
+            None => std::task::Poll::Ready(None),
+        }
+    }
+}
+
+async fn read_body(request: Request, limits: &Limits) -> Result<RestBody> {
+    let limit = limits.max_request_bytes;
     let content_type = request.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_ascii_lowercase();
     if let Some(length) = request.headers().get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|v| v.parse::<usize>().ok())
         && length > limit
     {
-        drain(request.into_body(), length.min(limit.saturating_mul(2))).await;
+        drain(request.into_body().into_data_stream(), length.min(limit.saturating_mul(2))).await;
         return Err(body_error(StatusCode::PAYLOAD_TOO_LARGE, String::new(), limit));
     }
     if content_type.starts_with("application/json") {
@@ -848,10 +862,23 @@ async fn read_body(request: Request, limit: usize) -> Result<RestBody> {
         return Ok(RestBody { json, parts: HashMap::new() });
     }
     if content_type.starts_with("multipart/form-data") {
+        // The parser reads the body through `rest`, so that what it leaves can be drained.
+        let (head, body) = request.into_parts();
+        let rest = Arc::new(Mutex::new(Some(body.into_data_stream())));
+        let request = Request::from_parts(head, axum::body::Body::from_stream(Rest(rest.clone())));
         let mut multipart = Multipart::from_request(request, &()).await.map_err(|e| body_error(e.status(), e.body_text(), limit))?;
         let mut json = None;
         let mut parts = HashMap::new();
+        let most = limits.list_cap(List::Parts);
         while let Some(field) = multipart.next_field().await.map_err(|e| body_error(e.status(), format!("bad multipart body: {}", e.body_text()), limit))? {
+            // A million empty parts took a 60 MB body to 212 MiB and 2 s of parsing.
+            if parts.len() + usize::from(json.is_some()) == most {
+                let left = rest.lock().unwrap_or_else(|p| p.into_inner()).take();
+                if let Some(left) = left {
+                    drain(left, limit.saturating_mul(2)).await;
+                }
+                return Err(limits.too_many(List::Parts));
+            }
             let Some(name) = field.name().map(str::to_string) else {
                 return Err(Error::invalid("body", "a multipart part has no name"));
             };
@@ -913,12 +940,12 @@ async fn estimate(State(state): State<Arc<AppState>>, query: std::result::Result
             Err(e) => {
                 // Read and drop the body first, as for a 413: a client still sending gets
                 // the 429 rather than a reset connection.
-                drain(request.into_body(), limits.max_request_bytes.saturating_mul(2)).await;
+                drain(request.into_body().into_data_stream(), limits.max_request_bytes.saturating_mul(2)).await;
                 return Err(e);
             }
         };
         // A body that stops arriving would hold its place for ever.
-        let body = tokio::time::timeout(limits.deadline, read_body(request, limits.max_request_bytes))
+        let body = tokio::time::timeout(limits.deadline, read_body(request, &limits))
             .await
             .map_err(|_| Error::DeadlineExceeded(format!("the request body did not arrive within {} ms (--deadline-ms)", limits.deadline.as_millis())))??;
         let deadline = Instant::now() + limits.deadline;
