@@ -835,9 +835,9 @@ async fn drain(mut stream: BodyDataStream, cap: usize) {
 }
 
 /// A body's stream shared with whoever may take it back ([`read_body`]'s drain).
-struct Rest(Arc<Mutex<Option<BodyDataStream>>>);
+struct Reclaimable(Arc<Mutex<Option<BodyDataStream>>>);
 
-impl tokio_stream::Stream for Rest {
+impl tokio_stream::Stream for Reclaimable {
     type Item = std::result::Result<Bytes, axum::Error>;
 
     fn poll_next(self: std::pin::Pin<&mut Self>, cx: &mut std::task::Context<'_>) -> std::task::Poll<Option<Self::Item>> {
@@ -865,7 +865,7 @@ async fn read_body(request: Request, limits: &Limits) -> Result<RestBody> {
         // The parser reads the body through `rest`, so that what it leaves can be drained.
         let (head, body) = request.into_parts();
         let rest = Arc::new(Mutex::new(Some(body.into_data_stream())));
-        let request = Request::from_parts(head, axum::body::Body::from_stream(Rest(rest.clone())));
+        let request = Request::from_parts(head, axum::body::Body::from_stream(Reclaimable(rest.clone())));
         let mut multipart = Multipart::from_request(request, &()).await.map_err(|e| body_error(e.status(), e.body_text(), limit))?;
         let mut json = None;
         let mut parts = HashMap::new();
