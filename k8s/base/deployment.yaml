@@ -87,12 +87,14 @@ spec:
               sleep:
                 seconds: 5
           resources:
+            # A request at the default limits (16 targets of 4.19 MP) peaks at about 3.7 GiB
+            # (README "How it runs"): the limit holds FLOWDEPTH_WORKERS (2) of them at once.
             requests:
               cpu: "2"
               memory: 2Gi
             limits:
               cpu: "4"
-              memory: 4Gi
+              memory: 8Gi
           securityContext:
             allowPrivilegeEscalation: false
             readOnlyRootFilesystem: true

@@ -343,13 +343,21 @@ pub struct EncodedMapJson {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub saturated: Option<usize>,
     /// base64.
-    pub data: String,
+    #[serde(serialize_with = "as_base64")]
+    #[schema(value_type = String)]
+    pub data: Vec<u8>,
 }
 
-impl From<&EncodedMap> for EncodedMapJson {
-    fn from(m: &EncodedMap) -> Self {
+/// Bytes as a base64 string, written straight into the response (a 16-target answer at
+/// the default limits holds 537 MB of maps; a base64 copy of them took 716 MB more).
+fn as_base64<S: serde::Serializer>(bytes: &[u8], serializer: S) -> std::result::Result<S::Ok, S::Error> {
+    serializer.collect_str(&base64::display::Base64Display::new(bytes, &BASE64))
+}
+
+impl From<EncodedMap> for EncodedMapJson {
+    fn from(m: EncodedMap) -> Self {
         let saturated = m.scale.map(|_| m.saturated);
-        EncodedMapJson { encoding: m.encoding, width: m.width, height: m.height, scale: m.scale, saturated, data: BASE64.encode(&m.data) }
+        EncodedMapJson { encoding: m.encoding, width: m.width, height: m.height, scale: m.scale, saturated, data: m.data }
     }
 }
 
@@ -794,13 +802,13 @@ fn respond(mut done: Estimated, query: &EstimateQuery) -> Result<Reply> {
         maps: done
             .results
             .iter()
-            .zip(&done.encoded)
+            .zip(std::mem::take(&mut done.encoded))
             .map(|(r, e)| TargetMapsJson {
                 index: r.index,
                 name: done.prepared.frames[r.index].name.clone(),
-                depth: (&e.depth).into(),
-                confidence: (&e.confidence).into(),
-                viz_png: e.viz_png.as_ref().map(|p| BASE64.encode(p)),
+                depth: e.depth.into(),
+                confidence: e.confidence.into(),
+                viz_png: e.viz_png.map(|p| BASE64.encode(p)),
             })
             .collect(),
         timings: done.timings,

@@ -83,7 +83,10 @@ impl Engine {
             external: &prepared.external,
             stop,
         };
-        let results = pipeline::estimate(&request, &flows, &self.fusions)?;
+        let mut results = pipeline::estimate(&request, &flows, &self.fusions)?;
+        // No answer carries the proposals: their maps (two for each source, each the depth
+        // map's size) go at once, before the answer is encoded.
+        results.iter_mut().for_each(|r| r.slots = Vec::new());
         // A flow the client sent for a pair the pipeline did not compute would be lost.
         if let Some(&(t, s)) = flows.unused().first() {
             let name = |i: usize| &prepared.frames[i].name;

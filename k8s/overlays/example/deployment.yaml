@@ -12,6 +12,7 @@ spec:
             requests:
               cpu: "4"
               memory: 4Gi
+            # 4 workers x about 3.7 GiB for a request at the default limits.
             limits:
               cpu: "8"
-              memory: 8Gi
+              memory: 16Gi
