@@ -17,9 +17,9 @@ pub type Pose = IsometryMatrix3<f64>;
 pub const ROTATION_TOLERANCE: f64 = 1e-3;
 
 /// The farthest a camera may be from the world origin along each axis, metres (10 million
-/// km: ECEF or UTM coordinates are well inside). float64 rounds a position there to about 1e-6 m, a small
-/// part of any baseline; at 1e15 m a 0.15 m baseline already came out 17% wrong, and
-/// at 1e308 m the baseline overflowed to infinity and the depth to NaN.
+/// km: ECEF or UTM coordinates are well inside). float64 rounds a position there to about
+/// 1e-6 m, a small part of any baseline; at 1e15 m a 0.15 m baseline already came out 17%
+/// wrong, and at 1e308 m the baseline overflowed to infinity and the depth to NaN.
 pub const MAX_POSITION_M: f64 = 1e10;
 
 /// Narrowest and widest angle of view, in degrees, that a frame's intrinsics may give

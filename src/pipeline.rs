@@ -603,7 +603,7 @@ fn check_external(frames: &[Frame], target: usize, proposals: &[ExternalProposal
             }
             let range = if what == "depth" { 0.0..=MAX_EXTERNAL_DEPTH_M } else { 0.0..=1.0 };
             if let Some(i) = map.data.iter().position(|v| !range.contains(v)) {
-                let want = if what == "depth" { "a depth in 0-1e6 m (0 = no depth)" } else { "a confidence in [0, 1]" };
+                let want = if what == "depth" { format!("a depth in 0-{MAX_EXTERNAL_DEPTH_M:e} m (0 = no depth)") } else { "a confidence in [0, 1]".into() };
                 return Err(Error::invalid(
                     format!("{field}.{what}"),
                     format!("{} at row {}, column {} is not {want}", map.data[i], i / map.width, i % map.width),

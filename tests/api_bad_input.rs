@@ -57,10 +57,6 @@ fn with_pb(mut r: pb::EstimateRequest, edit: impl FnOnce(&mut pb::EstimateReques
     r
 }
 
-fn f32_b64(v: &[f32]) -> String {
-    BASE64.encode(v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>())
-}
-
 /// A 16-bit PNG (grayscale, or RGB for `rgb`) whose header declares `w` x `h` pixels but
 /// whose data is one pixel's: a decoder that trusts the header allocates the declared size.
 fn png16_declaring(w: u32, h: u32, rgb: bool) -> Vec<u8> {

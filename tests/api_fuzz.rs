@@ -10,8 +10,6 @@ mod api_support;
 use std::time::Duration;
 
 use api_support::*;
-use base64::Engine as _;
-use base64::engine::general_purpose::STANDARD as BASE64;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde_json::{Value, json};
@@ -59,17 +57,13 @@ fn valid(rng: &mut ChaCha8Rng) -> Value {
     r["options"]["scale_from"] = json!(["fusion", "poses", "combined"][rng.random_range(0..3)]);
     if rng.random_bool(0.5) {
         let depth: Vec<f32> = (0..48 * 36).map(|_| if rng.random_bool(0.2) { 0.0 } else { rng.random_range(0.5..5.0) }).collect();
-        let mut proposal = json!({"target": 2, "depth": {"data": f32_base64(&depth), "width": 48, "height": 36}});
+        let mut proposal = json!({"target": 2, "depth": {"data": f32_b64(&depth), "width": 48, "height": 36}});
         if rng.random_bool(0.5) {
-            proposal["confidence"] = json!({"data": f32_base64(&vec![0.7f32; 48 * 36]), "width": 48, "height": 36});
+            proposal["confidence"] = json!({"data": f32_b64(&vec![0.7f32; 48 * 36]), "width": 48, "height": 36});
         }
         r["proposals"] = json!([proposal]);
     }
     r
-}
-
-fn f32_base64(v: &[f32]) -> String {
-    BASE64.encode(v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>())
 }
 
 /// JSON pointers of every value below `v`.
@@ -109,7 +103,10 @@ fn mutate(r: &mut Value, rng: &mut ChaCha8Rng) {
                     75..85 => json!([old]),
                     _ if old.is_number() && edit < 20 => json!(EXTREMES[rng.random_range(0..EXTREMES.len())]),
                     _ if old.is_number() && edit < 50 => json!(old.as_f64().unwrap() * rng.random_range(-3.0..3.0)),
-                    _ => anything()[rng.random_range(0..anything().len())].clone(),
+                    _ => {
+                        let mut values = anything();
+                        values.swap_remove(rng.random_range(0..values.len()))
+                    }
                 };
                 *r.pointer_mut(at).unwrap() = new;
             }
@@ -126,8 +123,7 @@ fn wrong_maps(body: &Value) -> Option<String> {
             if map["encoding"] != "float32" {
                 continue;
             }
-            let bytes = BASE64.decode(map["data"].as_str()?).ok()?;
-            if let Some(v) = bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).find(|&v| !ok(v)) {
+            if let Some(v) = f32s(&b64(&map["data"])).into_iter().find(|&v| !ok(v)) {
                 return Some(format!("{which} {v} in target {}", m["index"]));
             }
         }
@@ -162,7 +158,7 @@ async fn random_requests_get_a_sound_answer_or_a_clear_4xx() {
             _ => panic!("{status} {body}: {said}"),
         }
     }
-    assert!(i32::min(answered, refused) >= REQUESTS as i32 / 20, "too one-sided to test both: {answered} answered, {refused} refused");
+    assert!(answered.min(refused) >= REQUESTS / 20, "too one-sided to test both: {answered} answered, {refused} refused");
     server.stop().await;
 }
 

@@ -151,7 +151,7 @@ impl Limits {
             List::Targets => self.max_targets,
             List::Proposals => n.saturating_mul(crate::fusion::SLOTS),
             List::Flows => n.saturating_mul(n - 1),
-            List::Parts => [List::Frames, List::Proposals, List::Proposals, List::Flows].iter().fold(1, |a, &l| self.list_cap(l).saturating_add(a)),
+            List::Parts => self.list_cap(List::Proposals).saturating_mul(2).saturating_add(self.list_cap(List::Frames)).saturating_add(self.list_cap(List::Flows)).saturating_add(1),
         }
     }
 

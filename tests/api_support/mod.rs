@@ -181,6 +181,11 @@ pub fn f32s(bytes: &[u8]) -> Vec<f32> {
     bytes.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect()
 }
 
+/// Floats as base64 of their float32 little-endian bytes (a REST FLOAT32 map's `data`).
+pub fn f32_b64(v: &[f32]) -> String {
+    BASE64.encode(v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>())
+}
+
 pub fn b64(s: &Value) -> Vec<u8> {
     BASE64.decode(s.as_str().expect("a base64 string")).expect("valid base64")
 }
