@@ -342,6 +342,25 @@ fn past_its_deadline_or_abandoned_an_estimate_stops_computing() {
     assert!(asked < pairs, "{asked} of {pairs} flows were computed");
 }
 
+/// `estimate_each` hands each target's result on before the next target's flows start (so
+/// that a service can drop its slots' maps at once).
+#[test]
+fn each_target_is_handed_on_as_soon_as_it_is_fused() {
+    let (frames, _) = room(6);
+    let opts = options(FusionMode::Classical);
+    let external = BTreeMap::new();
+    let flows = SlowFlows(Default::default());
+    let request = Request { frames: &frames, targets: None, options: &opts, external: &external, stop: Stop::default() };
+    let handed: Vec<(usize, usize)> =
+        flowdepth::pipeline::estimate_each(&request, &flows, &Fusions::new(None), |r| (r.sources.len() + r.scale_sources.len(), flows.0.load(std::sync::atomic::Ordering::SeqCst))).unwrap();
+    assert!(handed.len() >= 3, "the test needs several targets: {handed:?}");
+    let mut pairs = 0;
+    for &(own, asked) in &handed {
+        pairs += own;
+        assert_eq!(asked, pairs, "flows computed when a target was handed on (its own and its predecessors' pairs: {pairs}): {handed:?}");
+    }
+}
+
 /// What the test models compute from slot 0's depth `depth` (`w` x `h`) at network
 /// resolution `f`: ln d averaged over f x f blocks (edge blocks hold fewer pixels), resized
 /// back bilinearly.

@@ -83,10 +83,8 @@ impl Engine {
             external: &prepared.external,
             stop,
         };
-        let mut results = pipeline::estimate(&request, &flows, &self.fusions)?;
-        // No answer carries the proposals: their maps (two for each source, each the depth
-        // map's size) go at once, before the answer is encoded.
-        results.iter_mut().for_each(|r| r.slots = Vec::new());
+        // No answer carries the proposals: each target's go as soon as it is fused.
+        let results = pipeline::estimate_each(&request, &flows, &self.fusions, |r| TargetResult { slots: Vec::new(), ..r })?;
         // A flow the client sent for a pair the pipeline did not compute would be lost.
         if let Some(&(t, s)) = flows.unused().first() {
             let name = |i: usize| &prepared.frames[i].name;
