@@ -5,7 +5,7 @@ pub mod onnx;
 pub mod supplied;
 
 use crate::camera::{Intrinsics, Pose};
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::grid::{FlowField, RgbImage};
 use crate::pipeline::Frame;
 
@@ -24,6 +24,20 @@ pub struct PosePrior {
 pub trait FlowEstimator: Send + Sync {
     fn name(&self) -> &str;
     fn estimate(&self, target: &RgbImage, source: &RgbImage, prior: Option<&PosePrior>) -> Result<FlowField>;
+}
+
+/// What every estimator checks first: the two images have one size and hold its pixels.
+pub fn check_pair(target: &RgbImage, source: &RgbImage) -> Result<()> {
+    let (w, h) = (target.width, target.height);
+    if !target.same_size(source) {
+        return Err(Error::invalid("source", format!("source image is {}x{} but the target is {w}x{h}", source.width, source.height)));
+    }
+    for (name, image) in [("target", target), ("source", source)] {
+        if image.data.len() != w * h {
+            return Err(Error::invalid(name, format!("{w}x{h} image holds {} pixels", image.data.len())));
+        }
+    }
+    Ok(())
 }
 
 impl<E: FlowEstimator + ?Sized> FlowEstimator for Box<E> {

@@ -52,7 +52,7 @@ use ort::session::Session;
 use ort::value::{Outlet, Tensor, TensorElementType, ValueType};
 use serde::{Deserialize, Serialize};
 
-use super::{FlowEstimator, PosePrior};
+use super::{FlowEstimator, PosePrior, check_pair};
 use crate::error::{Error, Result};
 use crate::grid::{FlowField, Grid, RgbImage, Tap};
 use crate::onnx_runtime::{self, SessionPool};
@@ -579,17 +579,7 @@ impl FlowEstimator for OnnxFlow {
 
     fn estimate(&self, target: &RgbImage, source: &RgbImage, _prior: Option<&PosePrior>) -> Result<FlowField> {
         let (w, h) = (target.width, target.height);
-        if !target.same_size(source) {
-            return Err(Error::invalid(
-                "source",
-                format!("source image is {}x{} but the target is {w}x{h}", source.width, source.height),
-            ));
-        }
-        for (name, image) in [("target", target), ("source", source)] {
-            if image.data.len() != w * h {
-                return Err(Error::invalid(name, format!("{w}x{h} image holds {} pixels", image.data.len())));
-            }
-        }
+        check_pair(target, source)?;
         if w == 0 || h == 0 {
             return Err(Error::invalid("target", "empty image"));
         }

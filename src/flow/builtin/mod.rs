@@ -48,7 +48,7 @@ use self::image::{Flow, Plane};
 use self::pool::Pool;
 use self::prior::LevelPrior;
 use self::search::{Level, PatchGrid, SearchParams};
-use super::{FlowEstimator, PosePrior};
+use super::{FlowEstimator, PosePrior, check_pair};
 use crate::error::{Error, Result};
 use crate::grid::{FlowField, Grid, RgbImage};
 
@@ -216,17 +216,7 @@ impl FlowEstimator for BuiltinFlow {
 
     fn estimate(&self, target: &RgbImage, source: &RgbImage, prior: Option<&PosePrior>) -> Result<FlowField> {
         let (w, h) = (target.width, target.height);
-        if !target.same_size(source) {
-            return Err(Error::invalid(
-                "source",
-                format!("source image is {}x{} but the target is {w}x{h}", source.width, source.height),
-            ));
-        }
-        for (name, image) in [("target", target), ("source", source)] {
-            if image.data.len() != w * h {
-                return Err(Error::invalid(name, format!("{w}x{h} image holds {} pixels", image.data.len())));
-            }
-        }
+        check_pair(target, source)?;
         if w == 0 || h == 0 {
             return Ok(Grid { width: w, height: h, data: Vec::new() });
         }
