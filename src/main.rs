@@ -275,7 +275,7 @@ fn estimate(
     };
     let request = pipeline::Request { frames: &window.frames, targets: window.targets.as_deref(), options: &window.options, external: &window.external, stop: Default::default() };
     // The proposals' maps are written only with --dump-proposals.
-    let keep = |r: pipeline::TargetResult| if outputs.dump_proposals { r } else { pipeline::TargetResult { slots: Vec::new(), ..r } };
+    let keep = |r: pipeline::TargetResult| Ok(if outputs.dump_proposals { r } else { pipeline::TargetResult { slots: Vec::new(), ..r } });
     let results = pipeline::estimate_each(&request, flows, fusions, keep).map_err(in_manifest)?;
     outputs::write_results(out, &window.frames, &results, &window.options, outputs)
 }

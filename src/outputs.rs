@@ -90,10 +90,15 @@ pub struct RefinementSummary {
     pub translation_scale: f64,
 }
 
+impl<'a> Summary<'a> {
+    pub fn new(options: &'a Options, targets: Vec<TargetSummary>) -> Summary<'a> {
+        Summary { flowdepth_version: env!("CARGO_PKG_VERSION"), options, min_baseline_m: options.threshold_m(), targets }
+    }
+}
+
 /// The JSON summary of a window's results.
 pub fn summarize<'a>(frames: &[Frame], results: &[TargetResult], options: &'a Options, outputs: &OutputOptions) -> Summary<'a> {
-    let targets = results.iter().map(|r| target_summary(r, |i| frames[i].name.clone(), outputs)).collect();
-    Summary { flowdepth_version: env!("CARGO_PKG_VERSION"), options, min_baseline_m: options.threshold_m(), targets }
+    Summary::new(options, results.iter().map(|r| target_summary(r, |i| frames[i].name.clone(), outputs)).collect())
 }
 
 /// The summary of one target; `name_of` gives a window frame's name by index.

@@ -365,14 +365,14 @@ fn plan(frames: &[Frame], centres: &[Vector3<f64>], targets: Option<&[usize]>, o
 
 /// Runs the pipeline on every planned target.
 pub fn estimate(request: &Request, flows: &dyn FlowProvider, fusions: &Fusions) -> Result<Vec<TargetResult>> {
-    estimate_each(request, flows, fusions, |result| result)
+    estimate_each(request, flows, fusions, Ok)
 }
 
 /// [`estimate`], each target's result handed to `each` as soon as it is fused, before the
-/// next target is computed: a caller that keeps less of it (a service's answer has no use
-/// for the slots' maps, two for each source, each the depth map's size) holds that much
-/// less while the request runs.
-pub fn estimate_each<T>(request: &Request, flows: &dyn FlowProvider, fusions: &Fusions, mut each: impl FnMut(TargetResult) -> T) -> Result<Vec<T>> {
+/// next target is computed: a caller that keeps less of it (a service keeps its answer:
+/// the maps encoded, without the slots' maps, two for each source, each the depth map's
+/// size) holds that much less while the request runs.
+pub fn estimate_each<T>(request: &Request, flows: &dyn FlowProvider, fusions: &Fusions, mut each: impl FnMut(TargetResult) -> Result<T>) -> Result<Vec<T>> {
     validate_window(request.frames)?;
     request.options.validate()?;
     let poses = request.options.poses(request.frames);
@@ -407,7 +407,7 @@ pub fn estimate_each<T>(request: &Request, flows: &dyn FlowProvider, fusions: &F
             let external = request.external.get(&target).map_or(&[][..], Vec::as_slice);
             estimate_target(request.frames, &poses, &centres, target, sources, external, request.options, request.stop, flows, fusion)
         })
-        .map(|result| result.map(&mut each))
+        .map(|result| result.and_then(&mut each))
         .collect()
 }
 

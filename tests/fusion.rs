@@ -343,7 +343,7 @@ fn past_its_deadline_or_abandoned_an_estimate_stops_computing() {
 }
 
 /// `estimate_each` hands each target's result on before the next target's flows start (so
-/// that a service can drop its slots' maps at once).
+/// that a service can encode its answer and drop its maps at once).
 #[test]
 fn each_target_is_handed_on_as_soon_as_it_is_fused() {
     let (frames, _) = room(6);
@@ -352,7 +352,7 @@ fn each_target_is_handed_on_as_soon_as_it_is_fused() {
     let flows = SlowFlows(Default::default());
     let request = Request { frames: &frames, targets: None, options: &opts, external: &external, stop: Stop::default() };
     let handed: Vec<(usize, usize)> =
-        flowdepth::pipeline::estimate_each(&request, &flows, &Fusions::new(None), |r| (r.sources.len() + r.scale_sources.len(), flows.0.load(std::sync::atomic::Ordering::SeqCst))).unwrap();
+        flowdepth::pipeline::estimate_each(&request, &flows, &Fusions::new(None), |r| Ok((r.sources.len() + r.scale_sources.len(), flows.0.load(std::sync::atomic::Ordering::SeqCst)))).unwrap();
     assert!(handed.len() >= 3, "the test needs several targets: {handed:?}");
     let mut pairs = 0;
     for &(own, asked) in &handed {

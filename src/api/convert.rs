@@ -1,6 +1,6 @@
 //! The transport-neutral request both front ends build ([`EstimateInput`]), its
 //! validation and decoding into the core's types ([`prepare`]), and the encoding of the
-//! results ([`encode_results`]). Every error names its field the same way for REST and
+//! results ([`answer_target`]). Every error names its field the same way for REST and
 //! gRPC: `frames[3].pose`, `frames[0].image`, `proposals[1].depth`, `flows[0].flow`,
 //! `targets[2]`, `options.fusion`.
 
@@ -16,7 +16,8 @@ use crate::error::{Error, Result};
 use crate::flow::builtin::Preset;
 use crate::grid::{FlowField, Grid, ScalarMap};
 use crate::io::{depth, flo, image as img, kitti_flow, npy, viz};
-use crate::pipeline::{ExternalProposal, Frame, Options, TargetResult};
+use crate::outputs::{OutputOptions, TargetSummary, target_summary};
+use crate::pipeline::{ExternalProposal, Frame, Options, TargetResult, ms_since};
 
 /// Image bytes: PNG/JPEG, or raw pixels.
 #[derive(Debug, Clone)]
@@ -400,22 +401,30 @@ fn encode_map(map: &ScalarMap, encoding: MapEncoding, scale: f32) -> Result<Enco
     Ok(EncodedMap { encoding, width: map.width, height: map.height, scale, saturated, data })
 }
 
-/// Encodes every target's depth, confidence and (when asked) colourised depth.
-pub fn encode_results(results: &[TargetResult], output: &OutputSpec) -> Result<Vec<EncodedTarget>> {
-    results
-        .iter()
-        .map(|r| {
-            Ok(EncodedTarget {
-                depth: encode_map(&r.depth, output.encoding, output.depth_scale)?,
-                confidence: encode_map(&r.confidence, output.encoding, CONFIDENCE_SCALE)?,
-                viz_png: if output.viz {
-                    Some(img::encode_png_rgb(&viz::depth_to_rgb(&r.depth, None)).map_err(|m| Error::Internal(format!("viz PNG: {m}")))?)
-                } else {
-                    None
-                },
-            })
-        })
-        .collect()
+/// One target of an answer: its summary and its maps encoded, made as soon as it is fused
+/// (so that its maps, and its proposals', go before the next target is computed).
+#[derive(Debug)]
+pub struct AnsweredTarget {
+    pub summary: TargetSummary,
+    pub encoded: EncodedTarget,
+    /// Time taken to encode it, ms.
+    pub encode_ms: f64,
+}
+
+/// Summarises a target (`name_of`: a window frame's name by index) and encodes its depth,
+/// confidence and (when asked) colourised depth.
+pub fn answer_target(r: &TargetResult, name_of: impl Fn(usize) -> String, output: &OutputSpec) -> Result<AnsweredTarget> {
+    let clock = std::time::Instant::now();
+    let encoded = EncodedTarget {
+        depth: encode_map(&r.depth, output.encoding, output.depth_scale)?,
+        confidence: encode_map(&r.confidence, output.encoding, CONFIDENCE_SCALE)?,
+        viz_png: if output.viz {
+            Some(img::encode_png_rgb(&viz::depth_to_rgb(&r.depth, None)).map_err(|m| Error::Internal(format!("viz PNG: {m}")))?)
+        } else {
+            None
+        },
+    };
+    Ok(AnsweredTarget { summary: target_summary(r, name_of, &OutputOptions::default()), encoded, encode_ms: ms_since(clock) })
 }
 
 /// Stage times of one request on its worker, ms.
@@ -432,13 +441,14 @@ pub struct ServiceTimings {
 }
 
 impl ServiceTimings {
-    /// Sums the core's per-target timings into the request's.
-    pub fn add_targets(&mut self, results: &[TargetResult]) {
-        for r in results {
-            self.flow_ms += r.timings.flow_ms;
-            self.refine_ms += r.timings.refine_ms;
-            self.proposal_ms += r.timings.proposal_ms;
-            self.fusion_ms += r.timings.fusion_ms;
+    /// Sums the core's per-target timings and their encoding into the request's.
+    pub fn add_targets(&mut self, targets: &[AnsweredTarget]) {
+        for t in targets {
+            self.flow_ms += t.summary.timings.flow_ms;
+            self.refine_ms += t.summary.timings.refine_ms;
+            self.proposal_ms += t.summary.timings.proposal_ms;
+            self.fusion_ms += t.summary.timings.fusion_ms;
+            self.encode_ms += t.encode_ms;
         }
     }
 }

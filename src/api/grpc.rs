@@ -13,7 +13,7 @@ use tonic::{Request, Response, Status, Streaming};
 
 use super::config::FlowBackend;
 use super::convert::{
-    EncodedMap, EncodedTarget, EstimateInput, FlowChoice, FlowEncoding, FlowInput, FlowPairInput, FrameInput, ImageInput, MapEncoding, MapInput, OutputSpec,
+    AnsweredTarget, EncodedMap, EstimateInput, FlowChoice, FlowEncoding, FlowInput, FlowPairInput, FrameInput, ImageInput, MapEncoding, MapInput, OutputSpec,
     PoseInput, ProposalInput, ServiceTimings, TargetRef, DEFAULT_DEPTH_SCALE,
 };
 use super::error::{code_name, to_status};
@@ -26,8 +26,7 @@ use crate::camera::{Intrinsics, PoseConvention};
 use crate::error::{Error, Result};
 use crate::flow::builtin::Preset;
 use crate::fusion::FusionMode;
-use crate::pipeline::{Direction, Options, ScaleFrom, TargetResult};
-use crate::outputs::{OutputOptions, target_summary};
+use crate::pipeline::{Direction, Options, ScaleFrom};
 use crate::refine::RefineOptions;
 use crate::select::ScenePreset;
 
@@ -208,10 +207,8 @@ fn fusion_mode(m: FusionMode) -> pb::FusionMode {
     }
 }
 
-/// One target's result as protobuf (the fields of [`target_summary`], as the REST reply
-/// has them); `names` are the window's frame names.
-pub fn target_result(r: &TargetResult, e: EncodedTarget, names: &[&str]) -> pb::TargetResult {
-    let t = target_summary(r, |i| names[i].to_string(), &OutputOptions::default());
+/// One target's result as protobuf (the fields of its summary, as the REST reply has them).
+pub fn target_result(AnsweredTarget { summary: t, encoded: e, .. }: AnsweredTarget) -> pb::TargetResult {
     pb::TargetResult {
         index: t.index as u32,
         name: t.name,
@@ -413,9 +410,8 @@ impl pb::depth_service_server::DepthService for GrpcApi {
                 .inference
                 .run(deadline, move |engine, ctx| {
                     estimate_job(engine, ctx, &metrics, || estimate_input(request), |done| {
-                        let names: Vec<&str> = done.prepared.frames.iter().map(|f| f.name.as_str()).collect();
                         Ok(pb::EstimateResponse {
-                            results: done.results.iter().zip(done.encoded).map(|(r, e)| target_result(r, e, &names)).collect(),
+                            results: done.targets.into_iter().map(target_result).collect(),
                             flowdepth_version: env!("CARGO_PKG_VERSION").into(),
                             min_baseline_m: done.prepared.options.threshold_m(),
                             timings: Some(stage_timings(&done.timings)),
@@ -515,10 +511,7 @@ impl pb::depth_service_server::DepthService for GrpcApi {
                     });
                     let step = w.push(engine, seq, input, &metrics, ctx.stop)?;
                     let response = match step.outcome {
-                        TrackOutcome::Depth { result, encoded, names } => {
-                            let names: Vec<&str> = names.iter().map(String::as_str).collect();
-                            pb::track_response::Outcome::Result(target_result(&result, *encoded, &names))
-                        }
+                        TrackOutcome::Depth(answered) => pb::track_response::Outcome::Result(target_result(*answered)),
                         TrackOutcome::Skip { kind, message } => pb::track_response::Outcome::Skip(skip(kind, message)),
                     };
                     Ok((response, step.window_frames, step.window_bytes))

@@ -36,7 +36,7 @@ use super::service::{Estimated, estimate_job};
 use crate::camera::{Intrinsics, PoseConvention};
 use crate::error::{Error, Result};
 use crate::flow::builtin::Preset;
-use crate::outputs::{OutputOptions, summarize};
+use crate::outputs::Summary;
 use crate::pipeline::Options;
 
 // ---------------------------------------------------------------------------------------
@@ -774,13 +774,13 @@ struct Reply {
     body: Vec<u8>,
 }
 
-fn respond(mut done: Estimated, query: &EstimateQuery) -> Result<Reply> {
+fn respond(done: Estimated, query: &EstimateQuery) -> Result<Reply> {
+    let Estimated { prepared, targets, timings } = done;
     if let Some(format) = query.format {
         let target = query.target.expect("checked before");
-        let Some(k) = done.results.iter().position(|r| r.index == target) else {
+        let Some(e) = targets.into_iter().find(|t| t.summary.index == target).map(|t| t.encoded) else {
             return Err(Error::invalid("target", format!("frame {target} is not among the request's targets")));
         };
-        let e = done.encoded.swap_remove(k);
         if format == FileFormat::Viz {
             return Ok(Reply { content_type: "image/png", headers: vec![], body: e.viz_png.unwrap_or_default() });
         }
@@ -796,22 +796,23 @@ fn respond(mut done: Estimated, query: &EstimateQuery) -> Result<Reply> {
         };
         return Ok(Reply { content_type, headers, body: m.data });
     }
-    let summary = summarize(&done.prepared.frames, &done.results, &done.prepared.options, &OutputOptions::default());
+    let (summaries, encoded): (Vec<_>, Vec<_>) = targets.into_iter().map(|t| (t.summary, t.encoded)).unzip();
+    let maps = summaries
+        .iter()
+        .zip(encoded)
+        .map(|(t, e)| TargetMapsJson {
+            index: t.index,
+            name: t.name.clone(),
+            depth: e.depth.into(),
+            confidence: e.confidence.into(),
+            viz_png: e.viz_png.map(|p| BASE64.encode(p)),
+        })
+        .collect();
+    let summary = Summary::new(&prepared.options, summaries);
     let response = EstimateResponseJson {
         summary: serde_json::to_value(&summary).map_err(|e| Error::Internal(format!("summary JSON: {e}")))?,
-        maps: done
-            .results
-            .iter()
-            .zip(std::mem::take(&mut done.encoded))
-            .map(|(r, e)| TargetMapsJson {
-                index: r.index,
-                name: done.prepared.frames[r.index].name.clone(),
-                depth: e.depth.into(),
-                confidence: e.confidence.into(),
-                viz_png: e.viz_png.map(|p| BASE64.encode(p)),
-            })
-            .collect(),
-        timings: done.timings,
+        maps,
+        timings,
     };
     let body = serde_json::to_vec(&response).map_err(|e| Error::Internal(format!("response JSON: {e}")))?;
     Ok(Reply { content_type: "application/json", headers: vec![], body })

@@ -15,14 +15,14 @@ use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
 use super::Limits;
 use super::config::FlowBackend;
-use super::convert::{FlowChoice, Prepared};
+use super::convert::{AnsweredTarget, FlowChoice, Prepared, ServiceTimings, answer_target};
 use super::metrics::Metrics;
 use crate::error::{Error, Result};
 use crate::flow::FlowEstimator;
 use crate::flow::builtin::{BuiltinFlow, Preset};
 use crate::flow::supplied::SuppliedFlows;
 use crate::fusion::{FusionMode, Fusions};
-use crate::pipeline::{self, Request, Stop, TargetResult};
+use crate::pipeline::{self, Request, Stop};
 use crate::select::ScenePreset;
 
 /// What a worker runs requests with: the flows, the fusions and the limits.
@@ -72,8 +72,9 @@ impl Engine {
     }
 
     /// Runs the pipeline on a decoded request: the client's flows where it sent them, the
-    /// asked-for flow for the other pairs.
-    pub fn estimate(&self, prepared: &mut Prepared, stop: Stop) -> Result<Vec<TargetResult>> {
+    /// asked-for flow for the other pairs; each target is answered (summarised and encoded)
+    /// as soon as it is fused, and its maps go.
+    pub fn estimate(&self, prepared: &mut Prepared, stop: Stop) -> Result<Vec<AnsweredTarget>> {
         let estimator = self.flow_for(&prepared.flow)?;
         let flows = SuppliedFlows::new(std::mem::take(&mut prepared.supplied), estimator);
         let request = Request {
@@ -83,21 +84,21 @@ impl Engine {
             external: &prepared.external,
             stop,
         };
-        // No answer carries the proposals: each target's go as soon as it is fused.
-        let results = pipeline::estimate_each(&request, &flows, &self.fusions, |r| TargetResult { slots: Vec::new(), ..r })?;
+        let name_of = |i: usize| prepared.frames[i].name.clone();
+        let answered = pipeline::estimate_each(&request, &flows, &self.fusions, |r| answer_target(&r, name_of, &prepared.output))?;
         // A flow the client sent for a pair the pipeline did not compute would be lost.
         if let Some(&(t, s)) = flows.unused().first() {
             let name = |i: usize| &prepared.frames[i].name;
-            let why = match results.iter().find(|r| r.index == t) {
+            let why = match answered.iter().find(|a| a.summary.index == t) {
                 None => format!("'{}' is not a target of this request", name(t)),
-                Some(r) => {
-                    let sources: Vec<String> = r.sources.iter().map(|s| format!("'{}'", name(s.index))).collect();
+                Some(a) => {
+                    let sources: Vec<String> = a.summary.sources.iter().map(|s| format!("'{}'", s.name)).collect();
                     format!("the sources of target '{}' are {}", name(t), sources.join(", "))
                 }
             };
             return Err(Error::invalid("flows", format!("the flow '{}' -> '{}' would not be used: {why}", name(t), name(s))));
         }
-        Ok(results)
+        Ok(answered)
     }
 
     /// One small estimate through the loaded flow and fusion: a 64 x 48 synthetic room,
@@ -306,9 +307,8 @@ fn worker(engine: &Engine, receiver: &Mutex<Receiver<Job>>) {
 /// A finished estimate, for a front end to turn into its response (on the worker).
 pub struct Estimated {
     pub prepared: Prepared,
-    pub results: Vec<TargetResult>,
-    pub encoded: Vec<super::convert::EncodedTarget>,
-    pub timings: super::convert::ServiceTimings,
+    pub targets: Vec<AnsweredTarget>,
+    pub timings: ServiceTimings,
 }
 
 /// The whole of one estimate on a worker: `parse` (the transport's body into the neutral
@@ -321,26 +321,23 @@ pub fn estimate_job<R>(
     parse: impl FnOnce() -> Result<super::convert::EstimateInput>,
     respond: impl FnOnce(Estimated) -> Result<R>,
 ) -> Result<R> {
-    use super::convert::{ServiceTimings, encode_results, prepare};
+    use super::convert::prepare;
     use crate::pipeline::ms_since;
     let started = Instant::now();
     let mut timings = ServiceTimings { queue_ms: ctx.queue_ms, ..ServiceTimings::default() };
     let mut prepared = prepare(parse()?, &engine.limits)?;
     timings.decode_ms = ms_since(started);
     metrics.observe_stage_ms("decode", timings.decode_ms);
-    let results = engine.estimate(&mut prepared, ctx.stop)?;
-    timings.add_targets(&results);
+    let targets = engine.estimate(&mut prepared, ctx.stop)?;
+    timings.add_targets(&targets);
     for (stage, ms) in [("flow", timings.flow_ms), ("refine", timings.refine_ms), ("proposal", timings.proposal_ms), ("fusion", timings.fusion_ms)] {
         metrics.observe_stage_ms(stage, ms);
     }
-    let encoding = Instant::now();
-    let encoded = encode_results(&results, &prepared.output)?;
-    let mut done = Estimated { prepared, results, encoded, timings };
-    // The encode time includes building the response, so it is measured twice: once
-    // before `respond` (for the response itself) and once after (for the metrics).
-    done.timings.encode_ms = ms_since(encoding);
-    done.timings.total_ms = ctx.queue_ms + ms_since(started);
-    let response = respond(done)?;
-    metrics.observe_stage_ms("encode", ms_since(encoding));
+    // The response's encode time is its targets' encoding; the metrics' also counts the
+    // response's making (`respond`).
+    timings.total_ms = ctx.queue_ms + ms_since(started);
+    let (encoded_ms, responding) = (timings.encode_ms, Instant::now());
+    let response = respond(Estimated { prepared, targets, timings })?;
+    metrics.observe_stage_ms("encode", encoded_ms + ms_since(responding));
     Ok(response)
 }

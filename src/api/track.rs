@@ -6,7 +6,7 @@
 
 use std::collections::VecDeque;
 
-use super::convert::{EncodedTarget, FlowChoice, FrameInput, OutputSpec, decode_frame, encode_results};
+use super::convert::{AnsweredTarget, FlowChoice, FrameInput, OutputSpec, answer_target, decode_frame};
 use super::metrics::Metrics;
 use super::service::Engine;
 use crate::error::{Error, Result};
@@ -37,9 +37,8 @@ impl SkipKind {
 
 #[derive(Debug)]
 pub enum TrackOutcome {
-    /// The frame's depth; `names` are the window's frame names (indices of `result` refer
-    /// to them).
-    Depth { result: Box<TargetResult>, encoded: Box<EncodedTarget>, names: Vec<String> },
+    /// The frame's depth, summarised and encoded.
+    Depth(Box<AnsweredTarget>),
     Skip { kind: SkipKind, message: String },
 }
 
@@ -151,21 +150,15 @@ impl TrackWindow {
         };
         let external = Default::default();
         let request = Request { frames, targets: Some(&[target]), options: &self.options, external: &external, stop };
-        let mut results = match pipeline::estimate(&request, estimator, &engine.fusions) {
-            Ok(r) => r,
+        let answer = |r: TargetResult| answer_target(&r, |i| frames[i].name.clone(), &self.output);
+        let answered = match pipeline::estimate_each(&request, estimator, &engine.fusions, answer) {
+            Ok(mut a) => a.remove(0),
             Err(e) => return self.skip_or_fail(e),
         };
-        let names = frames.iter().map(|f| f.name.clone()).collect();
-        let result = results.remove(0);
-        for (stage, ms) in [("flow", result.timings.flow_ms), ("refine", result.timings.refine_ms), ("fusion", result.timings.fusion_ms)] {
+        let timings = answered.summary.timings;
+        for (stage, ms) in [("flow", timings.flow_ms), ("refine", timings.refine_ms), ("fusion", timings.fusion_ms), ("encode", answered.encode_ms)] {
             metrics.observe_stage_ms(stage, ms);
         }
-        let encoding = std::time::Instant::now();
-        let encoded = match encode_results(std::slice::from_ref(&result), &self.output) {
-            Ok(mut e) => e.remove(0),
-            Err(e) => return self.skip_or_fail(e),
-        };
-        metrics.observe_stage("encode", encoding.elapsed());
-        Ok(self.step(TrackOutcome::Depth { result: Box::new(result), encoded: Box::new(encoded), names }))
+        Ok(self.step(TrackOutcome::Depth(Box::new(answered))))
     }
 }
