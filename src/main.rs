@@ -274,10 +274,10 @@ fn estimate(
         other => other,
     };
     let request = pipeline::Request { frames: &window.frames, targets: window.targets.as_deref(), options: &window.options, external: &window.external, stop: Default::default() };
-    // The proposals' maps are written only with --dump-proposals.
-    let keep = |r: pipeline::TargetResult| Ok(if outputs.dump_proposals { r } else { pipeline::TargetResult { slots: Vec::new(), ..r } });
-    let results = pipeline::estimate_each(&request, flows, fusions, keep).map_err(in_manifest)?;
-    outputs::write_results(out, &window.frames, &results, &window.options, outputs)
+    // Each target's files are staged as soon as it is fused, and its maps go.
+    let mut writer = outputs::ResultsWriter::new(out, &window.frames, *outputs)?;
+    pipeline::estimate_each(&request, flows, fusions, |r| writer.add(&r)).map_err(in_manifest)?;
+    writer.finish(&window.options)
 }
 
 fn flow(a: &Path, b: &Path, out: &Path, viz: Option<&Path>, estimator: &dyn FlowEstimator) -> flowdepth::Result<()> {

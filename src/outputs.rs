@@ -1,7 +1,8 @@
 //! Writing a window's results to a folder: per target `<name>.depth.npy`,
 //! `<name>.conf.npy` (float32, metres / [0, 1]), `<name>.viz.png` (colourised depth) and
-//! one `results.json`. Files are written to a staging folder first and moved into place
-//! only when all of them were written, so a failure leaves no partial outputs.
+//! one `results.json` ([`ResultsWriter`]). Files are written to a staging folder first and
+//! moved into place only when all of them were written, so a failure leaves no partial
+//! outputs.
 
 use std::path::{Path, PathBuf};
 
@@ -96,11 +97,6 @@ impl<'a> Summary<'a> {
     }
 }
 
-/// The JSON summary of a window's results.
-pub fn summarize<'a>(frames: &[Frame], results: &[TargetResult], options: &'a Options, outputs: &OutputOptions) -> Summary<'a> {
-    Summary::new(options, results.iter().map(|r| target_summary(r, |i| frames[i].name.clone(), outputs)).collect())
-}
-
 /// The summary of one target; `name_of` gives a window frame's name by index.
 pub fn target_summary(r: &TargetResult, name_of: impl Fn(usize) -> String, outputs: &OutputOptions) -> TargetSummary {
     let name = name_of(r.index);
@@ -153,45 +149,150 @@ pub fn target_summary(r: &TargetResult, name_of: impl Fn(usize) -> String, outpu
     }
 }
 
-/// Writes every output file of `results` into `dir` (created if needed), all or nothing.
-pub fn write_results(dir: &Path, frames: &[Frame], results: &[TargetResult], options: &Options, outputs: &OutputOptions) -> Result<()> {
-    let summary = summarize(frames, results, options, outputs);
-    let mut files: Vec<(String, Vec<u8>)> = Vec::new();
-    for (r, t) in results.iter().zip(&summary.targets) {
-        files.push((t.files.depth.clone(), encode_npy_map(&r.depth)));
-        files.push((t.files.confidence.clone(), encode_npy_map(&r.confidence)));
-        let viz = encode_png_rgb(&depth_to_rgb(&r.depth, None)).map_err(|e| Error::Internal(format!("viz PNG: {e}")))?;
-        files.push((t.files.viz.clone(), viz));
-        for (slot, [depth, conf]) in r.slots.iter().zip(&t.files.slots) {
-            files.push((depth.clone(), encode_npy_map(&slot.depth)));
-            files.push((conf.clone(), encode_npy_map(&slot.confidence)));
-        }
-    }
-    let json = serde_json::to_vec_pretty(&summary).map_err(|e| Error::Internal(format!("results.json: {e}")))?;
-    files.push(("results.json".into(), json));
-    write_all_or_nothing(dir, &files)
+/// Writes a window's results into a folder as they come, all or nothing: each target's
+/// files go into a staging folder inside it as soon as the target is fused (so that a long
+/// window's maps are not all held at once), and only [`ResultsWriter::finish`] writes
+/// `results.json` and moves every file into place. Dropped unfinished (an estimate that
+/// failed), it removes what it wrote, and the folder too if it made it.
+pub struct ResultsWriter<'a> {
+    dir: PathBuf,
+    staging: PathBuf,
+    made_dir: bool,
+    finished: bool,
+    frames: &'a [Frame],
+    outputs: OutputOptions,
+    targets: Vec<TargetSummary>,
+    /// Staged file names, in the order written.
+    files: Vec<String>,
 }
 
-/// Writes `files` into a staging folder inside `dir`, then renames each into `dir`.
-fn write_all_or_nothing(dir: &Path, files: &[(String, Vec<u8>)]) -> Result<()> {
-    std::fs::create_dir_all(dir).map_err(|e| Error::file(dir, format!("cannot create the output folder: {e}")))?;
-    let staging: PathBuf = dir.join(format!(".flowdepth-staging-{}", std::process::id()));
-    let result = (|| {
-        std::fs::create_dir_all(&staging).map_err(|e| Error::file(&staging, e))?;
-        for (name, bytes) in files {
-            let p = staging.join(name);
-            std::fs::write(&p, bytes).map_err(|e| Error::file(&p, e))?;
+impl<'a> ResultsWriter<'a> {
+    /// Makes `dir` (if needed) and its staging folder.
+    pub fn new(dir: &Path, frames: &'a [Frame], outputs: OutputOptions) -> Result<ResultsWriter<'a>> {
+        let made_dir = !dir.exists();
+        std::fs::create_dir_all(dir).map_err(|e| Error::file(dir, format!("cannot create the output folder: {e}")))?;
+        let staging = dir.join(format!(".flowdepth-staging-{}", std::process::id()));
+        let writer = ResultsWriter { dir: dir.into(), staging, made_dir, finished: false, frames, outputs, targets: Vec::new(), files: Vec::new() };
+        std::fs::create_dir_all(&writer.staging).map_err(|e| Error::file(&writer.staging, e))?;
+        Ok(writer)
+    }
+
+    /// Stages one target's depth, confidence, colourised depth (and, with
+    /// `dump_proposals`, its slots).
+    pub fn add(&mut self, r: &TargetResult) -> Result<()> {
+        let t = target_summary(r, |i| self.frames[i].name.clone(), &self.outputs);
+        let viz = encode_png_rgb(&depth_to_rgb(&r.depth, None)).map_err(|e| Error::Internal(format!("viz PNG: {e}")))?;
+        self.stage(&t.files.depth, &encode_npy_map(&r.depth))?;
+        self.stage(&t.files.confidence, &encode_npy_map(&r.confidence))?;
+        self.stage(&t.files.viz, &viz)?;
+        for (slot, [depth, conf]) in r.slots.iter().zip(&t.files.slots) {
+            self.stage(depth, &encode_npy_map(&slot.depth))?;
+            self.stage(conf, &encode_npy_map(&slot.confidence))?;
         }
-        for (i, (name, _)) in files.iter().enumerate() {
-            if let Err(e) = std::fs::rename(staging.join(name), dir.join(name)) {
-                for (moved, _) in &files[..i] {
-                    let _ = std::fs::remove_file(dir.join(moved));
+        self.targets.push(t);
+        Ok(())
+    }
+
+    /// Writes `results.json` and moves every staged file into the folder.
+    pub fn finish(mut self, options: &Options) -> Result<()> {
+        let summary = Summary::new(options, std::mem::take(&mut self.targets));
+        let json = serde_json::to_vec_pretty(&summary).map_err(|e| Error::Internal(format!("results.json: {e}")))?;
+        self.stage("results.json", &json)?;
+        for (i, name) in self.files.iter().enumerate() {
+            if let Err(e) = std::fs::rename(self.staging.join(name), self.dir.join(name)) {
+                for moved in &self.files[..i] {
+                    let _ = std::fs::remove_file(self.dir.join(moved));
                 }
-                return Err(Error::file(dir.join(name), e));
+                return Err(Error::file(self.dir.join(name), e));
             }
         }
+        self.finished = true;
         Ok(())
-    })();
-    let _ = std::fs::remove_dir_all(&staging);
-    result
+    }
+
+    fn stage(&mut self, name: &str, bytes: &[u8]) -> Result<()> {
+        let p = self.staging.join(name);
+        std::fs::write(&p, bytes).map_err(|e| Error::file(&p, e))?;
+        self.files.push(name.into());
+        Ok(())
+    }
+}
+
+impl Drop for ResultsWriter<'_> {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.staging);
+        if self.made_dir && !self.finished {
+            // The folder it made holds nothing else (remove_dir leaves one that is not empty).
+            let _ = std::fs::remove_dir(&self.dir);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::camera::{Intrinsics, Pose};
+    use crate::grid::Grid;
+
+    fn frames() -> Vec<Frame> {
+        ["a", "b"]
+            .map(|name| Frame {
+                name: name.into(),
+                image: Grid::filled(4, 3, [0; 3]),
+                intrinsics: Intrinsics { fx: 4.0, fy: 4.0, cx: 1.5, cy: 1.0 },
+                c2w: Pose::identity(),
+            })
+            .into()
+    }
+
+    fn result(index: usize) -> TargetResult {
+        TargetResult {
+            index,
+            depth: Grid::filled(4, 3, 2.0),
+            confidence: Grid::filled(4, 3, 0.5),
+            fusion: FusionMode::Classical,
+            slots: Vec::new(),
+            sources: Vec::new(),
+            sigma: 1.0,
+            poses_scale: None,
+            scale_factor: None,
+            scale_sources: Vec::new(),
+            timings: Timings::default(),
+        }
+    }
+
+    fn listing(dir: &Path) -> Vec<String> {
+        let mut names: Vec<String> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+        names.sort();
+        names
+    }
+
+    /// Each target is staged when added; only `finish` moves the files into place, and a
+    /// writer dropped before it leaves the folder as it found it.
+    #[test]
+    fn results_are_staged_as_they_come_and_placed_all_or_nothing() {
+        let tmp = tempfile::tempdir().unwrap();
+        let (frames, out) = (frames(), tmp.path().join("out"));
+        let mut writer = ResultsWriter::new(&out, &frames, OutputOptions::default()).unwrap();
+        writer.add(&result(1)).unwrap();
+        assert_eq!(listing(&writer.staging), ["b.conf.npy", "b.depth.npy", "b.viz.png"]);
+        drop(writer);
+        assert!(!out.exists(), "an unfinished writer left the folder it made");
+        std::fs::create_dir(&out).unwrap();
+        std::fs::write(out.join("mine.txt"), "kept").unwrap();
+        let mut writer = ResultsWriter::new(&out, &frames, OutputOptions::default()).unwrap();
+        writer.add(&result(0)).unwrap();
+        drop(writer);
+        assert_eq!(listing(&out), ["mine.txt"]);
+        let mut writer = ResultsWriter::new(&out, &frames, OutputOptions::default()).unwrap();
+        writer.add(&result(0)).unwrap();
+        writer.add(&result(1)).unwrap();
+        writer.finish(&Options::default()).unwrap();
+        let files = ["a.conf.npy", "a.depth.npy", "a.viz.png", "b.conf.npy", "b.depth.npy", "b.viz.png", "mine.txt", "results.json"];
+        assert_eq!(listing(&out), files);
+        let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("results.json")).unwrap()).unwrap();
+        let names: Vec<&str> = summary["targets"].as_array().unwrap().iter().map(|t| t["name"].as_str().unwrap()).collect();
+        assert_eq!(names, ["a", "b"]);
+        assert_eq!(crate::io::npy::read_npy_map(out.join("b.depth.npy")).unwrap().data, [2.0; 12]);
+    }
 }
