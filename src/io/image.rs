@@ -118,6 +118,24 @@ mod tests {
         }
     }
 
+    /// Pixels are taken as stored: an EXIF orientation (a phone's portrait JPEG, stored
+    /// landscape and tagged "rotate 90") is not applied, so a frame's intrinsics and its
+    /// answer's maps refer to the stored pixel grid.
+    #[test]
+    fn an_exif_orientation_is_not_applied() {
+        use ::image::ImageDecoder;
+        // TIFF, big-endian: one IFD entry, Orientation (0x0112), SHORT, 1 value: 6.
+        let exif = [b"MM\0*\0\0\0\x08\0\x01".as_slice(), &[0x01, 0x12, 0, 3, 0, 0, 0, 1, 0, 6, 0, 0], &[0; 4]].concat();
+        let mut jpeg = Vec::new();
+        let mut encoder = ::image::codecs::jpeg::JpegEncoder::new(&mut jpeg);
+        ::image::ImageEncoder::set_exif_metadata(&mut encoder, exif).unwrap();
+        encoder.encode(&[200u8, 100, 50].repeat(16 * 8), 16, 8, ::image::ExtendedColorType::Rgb8).unwrap();
+        let mut decoder = ::image::codecs::jpeg::JpegDecoder::new(std::io::Cursor::new(&jpeg)).unwrap();
+        assert_eq!(decoder.orientation().unwrap(), ::image::metadata::Orientation::Rotate90);
+        let rgb = decode_image(&jpeg).unwrap();
+        assert_eq!((rgb.width, rgb.height), (16, 8));
+    }
+
     #[test]
     fn garbage_and_truncated_input_are_rejected() {
         let err = decode_image(b"hello").unwrap_err();
