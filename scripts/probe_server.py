@@ -26,10 +26,20 @@ def stop(server):
     server.wait()
 
 
+def status_mib(pid, key):
+    """A memory line of the process's /proc status (VmHWM: its peak resident memory, VmRSS:
+    its resident memory now), MiB; None once the process has gone (its status then has no
+    such line, or is gone)."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            return next((int(line.split()[1]) / 1024 for line in f if line.startswith(f"{key}:")), None)
+    except FileNotFoundError:
+        return None
+
+
 def peak_mib(pid):
     """The process's peak resident memory (VmHWM), MiB."""
-    with open(f"/proc/{pid}/status") as f:
-        for line in f:
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024
-    raise RuntimeError("no VmHWM")
+    mib = status_mib(pid, "VmHWM")
+    if mib is None:
+        raise RuntimeError("no VmHWM")
+    return mib

@@ -97,8 +97,9 @@ impl<'a> Summary<'a> {
     }
 }
 
-/// The summary of one target; `name_of` gives a window frame's name by index.
-pub fn target_summary(r: &TargetResult, name_of: impl Fn(usize) -> String, outputs: &OutputOptions) -> TargetSummary {
+/// The summary of one target of the window `frames`.
+pub fn target_summary(r: &TargetResult, frames: &[Frame], outputs: &OutputOptions) -> TargetSummary {
+    let name_of = |i: usize| frames[i].name.clone();
     let name = name_of(r.index);
     let covered = r.depth.data.iter().filter(|&&d| d > 0.0).count();
     TargetSummary {
@@ -180,7 +181,7 @@ impl<'a> ResultsWriter<'a> {
     /// Stages one target's depth, confidence, colourised depth (and, with
     /// `dump_proposals`, its slots).
     pub fn add(&mut self, r: &TargetResult) -> Result<()> {
-        let t = target_summary(r, |i| self.frames[i].name.clone(), &self.outputs);
+        let t = target_summary(r, self.frames, &self.outputs);
         let viz = encode_png_rgb(&depth_to_rgb(&r.depth, None)).map_err(|e| Error::Internal(format!("viz PNG: {e}")))?;
         self.stage(&t.files.depth, &encode_npy_map(&r.depth))?;
         self.stage(&t.files.confidence, &encode_npy_map(&r.confidence))?;

@@ -411,9 +411,9 @@ pub struct AnsweredTarget {
     pub encode_ms: f64,
 }
 
-/// Summarises a target (`name_of`: a window frame's name by index) and encodes its depth,
-/// confidence and (when asked) colourised depth.
-pub fn answer_target(r: &TargetResult, name_of: impl Fn(usize) -> String, output: &OutputSpec) -> Result<AnsweredTarget> {
+/// Summarises a target of the window `frames` and encodes its depth, confidence and (when
+/// asked) colourised depth.
+pub fn answer_target(r: &TargetResult, frames: &[Frame], output: &OutputSpec) -> Result<AnsweredTarget> {
     let clock = std::time::Instant::now();
     let encoded = EncodedTarget {
         depth: encode_map(&r.depth, output.encoding, output.depth_scale)?,
@@ -424,7 +424,7 @@ pub fn answer_target(r: &TargetResult, name_of: impl Fn(usize) -> String, output
             None
         },
     };
-    Ok(AnsweredTarget { summary: target_summary(r, name_of, &OutputOptions::default()), encoded, encode_ms: ms_since(clock) })
+    Ok(AnsweredTarget { summary: target_summary(r, frames, &OutputOptions::default()), encoded, encode_ms: ms_since(clock) })
 }
 
 /// Stage times of one request on its worker, ms.

@@ -84,8 +84,7 @@ impl Engine {
             external: &prepared.external,
             stop,
         };
-        let name_of = |i: usize| prepared.frames[i].name.clone();
-        let answered = pipeline::estimate_each(&request, &flows, &self.fusions, |r| answer_target(&r, name_of, &prepared.output))?;
+        let answered = pipeline::estimate_each(&request, &flows, &self.fusions, |r| answer_target(&r, &prepared.frames, &prepared.output))?;
         // A flow the client sent for a pair the pipeline did not compute would be lost.
         if let Some(&(t, s)) = flows.unused().first() {
             let name = |i: usize| &prepared.frames[i].name;

@@ -10,7 +10,7 @@ use super::convert::{AnsweredTarget, FlowChoice, FrameInput, OutputSpec, answer_
 use super::metrics::Metrics;
 use super::service::Engine;
 use crate::error::{Error, Result};
-use crate::pipeline::{self, Frame, Options, Request, Stop, TargetResult};
+use crate::pipeline::{self, Frame, Options, Request, Stop};
 
 /// Why a frame got no depth.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -150,8 +150,7 @@ impl TrackWindow {
         };
         let external = Default::default();
         let request = Request { frames, targets: Some(&[target]), options: &self.options, external: &external, stop };
-        let answer = |r: TargetResult| answer_target(&r, |i| frames[i].name.clone(), &self.output);
-        let answered = match pipeline::estimate_each(&request, estimator, &engine.fusions, answer) {
+        let answered = match pipeline::estimate_each(&request, estimator, &engine.fusions, |r| answer_target(&r, frames, &self.output)) {
             Ok(mut a) => a.remove(0),
             Err(e) => return self.skip_or_fail(e),
         };
