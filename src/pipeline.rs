@@ -402,10 +402,21 @@ pub fn estimate_each<T>(request: &Request, flows: &dyn FlowProvider, fusions: &F
         }
     }
     let fusion = fusions.get(request.options.fusion)?;
-    plan.into_iter()
+    // Each target's further frames fitting the poses' scale; then every pair whose flow
+    // will be asked for is known, and the flows are told before any is computed.
+    let plan: Vec<(usize, Sources, Vec<usize>)> = plan
+        .into_iter()
         .map(|(target, sources)| {
+            let further = request.options.scale_frames(&centres, target, &sources);
+            (target, sources, further)
+        })
+        .collect();
+    let pairs: Vec<(usize, usize)> = plan.iter().flat_map(|(t, sources, further)| sources.frames().chain(further.iter().copied()).map(|s| (*t, s))).collect();
+    flows.check_pairs(request.frames, &pairs)?;
+    plan.into_iter()
+        .map(|(target, sources, scale_frames)| {
             let external = request.external.get(&target).map_or(&[][..], Vec::as_slice);
-            estimate_target(request.frames, &poses, &centres, target, sources, external, request.options, request.stop, flows, fusion)
+            estimate_target(request.frames, &poses, &centres, target, sources, scale_frames, external, request.options, request.stop, flows, fusion)
         })
         .map(|result| result.and_then(&mut each))
         .collect()
@@ -418,6 +429,7 @@ fn estimate_target(
     centres: &[Vector3<f64>],
     target: usize,
     sources: Sources,
+    scale_frames: Vec<usize>,
     external: &[ExternalProposal],
     options: &Options,
     stop: Stop,
@@ -431,7 +443,6 @@ fn estimate_target(
     let mut timings = Timings::default();
     let aligning = options.refine && options.refine_options.align_scales;
     let fitting = options.fits_poses_scale();
-    let scale_frames = options.scale_frames(centres, target, &sources);
     let pairs: Vec<(usize, Direction)> = sources.back.iter().map(|&s| (s, Direction::Back)).chain(sources.fwd.iter().map(|&s| (s, Direction::Fwd))).collect();
     // Every two-view computation of the target at once: the sources' (the first error in
     // source order fails the target) and the further frames' (one whose flow or refinement

@@ -9,6 +9,7 @@ use flowdepth::Error;
 use flowdepth::camera::{relative_pose, rotation_error_deg};
 use flowdepth::eval::fusion_data::{PoseNoise, perturb_frames};
 use flowdepth::flow::builtin::{BuiltinFlow, Preset};
+use flowdepth::flow::supplied::SuppliedFlows;
 use flowdepth::flow::{FlowProvider, PosePrior};
 use flowdepth::fusion::classical::ClassicalFusion;
 use flowdepth::fusion::onnx::{OnnxFusion, OnnxFusionOptions};
@@ -340,6 +341,44 @@ fn past_its_deadline_or_abandoned_an_estimate_stops_computing() {
     let (cut, asked) = counted(Stop { deadline: None, abandoned: Some(&gone) });
     assert!(matches!(cut, Err(Error::Cancelled(_))), "{cut:?}");
     assert!(asked < pairs, "{asked} of {pairs} flows were computed");
+}
+
+/// A flow the client sent for a pair the pipeline will not compute is refused before any
+/// flow is computed, not after the whole request; the pairs it computes include the
+/// further frames that fit the poses' scale.
+#[test]
+fn a_supplied_flow_no_pair_takes_is_refused_before_any_flow_is_computed() {
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let (frames, _) = flowdepth::eval::fusion_data::synthetic_sequence(&mut rng, ScenePreset::Indoor, 160, 120, 9);
+    let opts = Options { scale_from: ScaleFrom::Poses, ..options(FusionMode::Classical) };
+    let centres = opts.centres(&frames);
+    let sources = opts.sources(&centres, 4);
+    let further = opts.scale_frames(&centres, 4, &sources);
+    let taken: Vec<usize> = sources.frames().chain(further.iter().copied()).collect();
+    let idle = (0..9).find(|&s| s != 4 && !taken.contains(&s)).expect("the test needs a frame target 4 does not take");
+    assert!(!further.is_empty(), "the test needs a further frame: sources {sources:?}");
+    let external = BTreeMap::new();
+    let supplied = |pair: (usize, usize)| {
+        let fallback = SlowFlows(Default::default());
+        let prior = PosePrior { k_target: frames[pair.0].intrinsics, k_source: frames[pair.1].intrinsics, t_ts: relative_pose(&frames[pair.0].c2w, &frames[pair.1].c2w) };
+        let flow = BuiltinFlow::new(Preset::Fast).flow(&frames, pair.0, pair.1, &prior).unwrap();
+        let flows = SuppliedFlows::new(BTreeMap::from([(pair, flow)]), &fallback);
+        let request = Request { frames: &frames, targets: Some(&[4]), options: &opts, external: &external, stop: Stop::default() };
+        let r = estimate(&request, &flows, &Fusions::new(None));
+        (r.map_err(|e| e.to_string()), fallback.0.into_inner())
+    };
+    let names: Vec<String> = taken.iter().map(|&s| format!("'{}'", frames[s].name)).collect();
+    let (t, s) = (&frames[4].name, &frames[idle].name);
+    let (r, computed) = supplied((4, idle));
+    assert_eq!(r.err(), Some(format!("flows: the flow '{t}' -> '{s}' would not be used: target '{t}' takes the flows to {} (its sources, then any frames fitting its poses' scale)", names.join(", "))));
+    assert_eq!(computed, 0, "flows computed before the refusal");
+    let (r, computed) = supplied((idle, 4));
+    assert!(r.as_ref().is_err_and(|e| e.ends_with(&format!("'{s}' is not a target of this request"))) && computed == 0, "{r:?} after {computed} flows");
+    // The client's flow of a source and of a further frame each stand for its pair.
+    for pair in [(4, sources.frames().next().unwrap()), (4, further[0])] {
+        let (r, computed) = supplied(pair);
+        assert!(r.is_ok() && computed == taken.len() - 1, "{pair:?}: {:?} with {computed} of {} flows computed", r.err(), taken.len());
+    }
 }
 
 /// `estimate_each` hands each target's result on before the next target's flows start (so

@@ -84,20 +84,7 @@ impl Engine {
             external: &prepared.external,
             stop,
         };
-        let answered = pipeline::estimate_each(&request, &flows, &self.fusions, |r| answer_target(&r, &prepared.frames, &prepared.output))?;
-        // A flow the client sent for a pair the pipeline did not compute would be lost.
-        if let Some(&(t, s)) = flows.unused().first() {
-            let name = |i: usize| &prepared.frames[i].name;
-            let why = match answered.iter().find(|a| a.summary.index == t) {
-                None => format!("'{}' is not a target of this request", name(t)),
-                Some(a) => {
-                    let sources: Vec<String> = a.summary.sources.iter().map(|s| format!("'{}'", s.name)).collect();
-                    format!("the sources of target '{}' are {}", name(t), sources.join(", "))
-                }
-            };
-            return Err(Error::invalid("flows", format!("the flow '{}' -> '{}' would not be used: {why}", name(t), name(s))));
-        }
-        Ok(answered)
+        pipeline::estimate_each(&request, &flows, &self.fusions, |r| answer_target(&r, &prepared.frames, &prepared.output))
     }
 
     /// One small estimate through the loaded flow and fusion: a 64 x 48 synthetic room,
@@ -329,9 +316,7 @@ pub fn estimate_job<R>(
     metrics.observe_stage_ms("decode", timings.decode_ms);
     let targets = engine.estimate(&mut prepared, ctx.stop)?;
     timings.add_targets(&targets);
-    for (stage, ms) in [("flow", timings.flow_ms), ("refine", timings.refine_ms), ("proposal", timings.proposal_ms), ("fusion", timings.fusion_ms)] {
-        metrics.observe_stage_ms(stage, ms);
-    }
+    metrics.observe_core(&timings);
     // The response's encode time is its targets' encoding; the metrics' also counts the
     // response's making (`respond`).
     timings.total_ms = ctx.queue_ms + ms_since(started);

@@ -57,6 +57,13 @@ pub trait FlowProvider: Sync {
     /// Flow from `frames[target]` to `frames[source]`; `prior` is what the window's poses
     /// say about the two views.
     fn flow(&self, frames: &[Frame], target: usize, source: usize, prior: &PosePrior) -> Result<FlowField>;
+
+    /// Told, before any flow is computed, every (target, source) pair the pipeline will ask
+    /// for: a provider holding flows it would not be asked for says so
+    /// ([`supplied::SuppliedFlows`]).
+    fn check_pairs(&self, _frames: &[Frame], _pairs: &[(usize, usize)]) -> Result<()> {
+        Ok(())
+    }
 }
 
 impl<E: FlowEstimator + ?Sized> FlowProvider for E {

@@ -4,9 +4,8 @@
 //! a request and held in memory ([`SuppliedFlows`], the REST and gRPC front ends), with
 //! the pairs the client left out computed by a fallback provider.
 
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::sync::Mutex;
 
 use super::{FlowProvider, PosePrior};
 use crate::error::{Error, Result};
@@ -42,28 +41,35 @@ impl FlowProvider for FlowDir {
 pub struct SuppliedFlows<'a> {
     flows: BTreeMap<(usize, usize), FlowField>,
     fallback: &'a dyn FlowProvider,
-    /// Every pair asked for so far.
-    asked: Mutex<BTreeSet<(usize, usize)>>,
 }
 
 impl<'a> SuppliedFlows<'a> {
     pub fn new(flows: BTreeMap<(usize, usize), FlowField>, fallback: &'a dyn FlowProvider) -> Self {
-        SuppliedFlows { flows, fallback, asked: Mutex::default() }
-    }
-
-    /// The supplied pairs that were never asked for, in order.
-    pub fn unused(&self) -> Vec<(usize, usize)> {
-        let asked = self.asked.lock().unwrap_or_else(|p| p.into_inner());
-        self.flows.keys().filter(|pair| !asked.contains(pair)).copied().collect()
+        SuppliedFlows { flows, fallback }
     }
 }
 
 impl FlowProvider for SuppliedFlows<'_> {
     fn flow(&self, frames: &[Frame], target: usize, source: usize, prior: &PosePrior) -> Result<FlowField> {
-        self.asked.lock().unwrap_or_else(|p| p.into_inner()).insert((target, source));
         match self.flows.get(&(target, source)) {
             Some(flow) => Ok(flow.clone()),
             None => self.fallback.flow(frames, target, source, prior),
         }
+    }
+
+    /// A flow the client sent for a pair the pipeline will not compute would be lost: the
+    /// first one (in pair order) is an error.
+    fn check_pairs(&self, frames: &[Frame], pairs: &[(usize, usize)]) -> Result<()> {
+        let Some(&(t, s)) = self.flows.keys().find(|pair| !pairs.contains(pair)) else {
+            return Ok(());
+        };
+        let name = |i: usize| &frames[i].name;
+        let taken: Vec<String> = pairs.iter().filter(|p| p.0 == t).map(|p| format!("'{}'", name(p.1))).collect();
+        let why = if taken.is_empty() {
+            format!("'{}' is not a target of this request", name(t))
+        } else {
+            format!("target '{}' takes the flows to {} (its sources, then any frames fitting its poses' scale)", name(t), taken.join(", "))
+        };
+        Err(Error::invalid("flows", format!("the flow '{}' -> '{}' would not be used: {why}", name(t), name(s))))
     }
 }
