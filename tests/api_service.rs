@@ -358,19 +358,6 @@ async fn deadlines_give_504_and_deadline_exceeded() {
     server.stop().await;
 }
 
-/// Waits (up to 30 s) until the server's `/metrics` has the line `line`.
-async fn metric_line(server: &TestServer, line: &str) {
-    let started = Instant::now();
-    loop {
-        let metrics = server.http.get(format!("{}/metrics", server.rest)).send().await.unwrap().text().await.unwrap();
-        if metrics.lines().any(|l| l == line) {
-            return;
-        }
-        assert!(started.elapsed() < Duration::from_secs(30), "no line {line:?} in 30 s:\n{metrics}");
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
-}
-
 /// A request whose client goes away (a REST client's timeout closes the connection, a
 /// gRPC client's drop resets the stream) stops being computed at its next two-view
 /// computation: its worker starts no further flow and is free for the next request.

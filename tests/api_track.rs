@@ -120,6 +120,10 @@ async fn track_streams_forty_icl_nuim_frames_with_the_window_bound() {
     for (i, r) in responses.iter().take(5).enumerate() {
         assert!(matches!(r.outcome, Some(pb::track_response::Outcome::Skip(_))), "frame {i}");
     }
+    // Each depth result's stages are in the metrics, once.
+    for stage in ["flow", "refine", "proposal", "fusion", "encode"] {
+        metric_line(&server, &format!("flowdepth_stage_seconds_count{{stage=\"{stage}\"}} {depth}")).await;
+    }
     server.stop().await;
 }
 

@@ -12,6 +12,8 @@ use std::time::Duration;
 
 use prometheus::{Encoder, HistogramOpts, HistogramVec, IntCounter, IntCounterVec, IntGauge, Opts, Registry, TextEncoder};
 
+use super::convert::ServiceTimings;
+
 pub struct Metrics {
     registry: Registry,
     pub requests: IntCounterVec,
@@ -76,6 +78,13 @@ impl Metrics {
 
     pub fn observe_stage_ms(&self, stage: &str, ms: f64) {
         self.stages.with_label_values(&[stage]).observe(ms / 1e3);
+    }
+
+    /// The core's stages (flow, refine, proposal, fusion) of a request or of a Track frame.
+    pub fn observe_core(&self, t: &ServiceTimings) {
+        for (stage, ms) in [("flow", t.flow_ms), ("refine", t.refine_ms), ("proposal", t.proposal_ms), ("fusion", t.fusion_ms)] {
+            self.observe_stage_ms(stage, ms);
+        }
     }
 
     pub fn observe_request(&self, route: &str, status: &str, d: Duration) {

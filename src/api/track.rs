@@ -6,7 +6,7 @@
 
 use std::collections::VecDeque;
 
-use super::convert::{AnsweredTarget, FlowChoice, FrameInput, OutputSpec, answer_target, decode_frame};
+use super::convert::{AnsweredTarget, FlowChoice, FrameInput, OutputSpec, ServiceTimings, answer_target, decode_frame};
 use super::metrics::Metrics;
 use super::service::Engine;
 use crate::error::{Error, Result};
@@ -154,10 +154,10 @@ impl TrackWindow {
             Ok(mut a) => a.remove(0),
             Err(e) => return self.skip_or_fail(e),
         };
-        let timings = answered.summary.timings;
-        for (stage, ms) in [("flow", timings.flow_ms), ("refine", timings.refine_ms), ("fusion", timings.fusion_ms), ("encode", answered.encode_ms)] {
-            metrics.observe_stage_ms(stage, ms);
-        }
+        let mut timings = ServiceTimings::default();
+        timings.add_targets(std::slice::from_ref(&answered));
+        metrics.observe_core(&timings);
+        metrics.observe_stage_ms("encode", timings.encode_ms);
         Ok(self.step(TrackOutcome::Depth(Box::new(answered))))
     }
 }

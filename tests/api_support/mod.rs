@@ -194,3 +194,16 @@ pub fn b64(s: &Value) -> Vec<u8> {
 pub fn bits(v: &[f32]) -> Vec<u32> {
     v.iter().map(|x| x.to_bits()).collect()
 }
+
+/// Waits (up to 30 s) until the server's `/metrics` has the line `line`.
+pub async fn metric_line(server: &TestServer, line: &str) {
+    let started = Instant::now();
+    loop {
+        let metrics = server.http.get(format!("{}/metrics", server.rest)).send().await.unwrap().text().await.unwrap();
+        if metrics.lines().any(|l| l == line) {
+            return;
+        }
+        assert!(started.elapsed() < Duration::from_secs(30), "no line {line:?} in 30 s:\n{metrics}");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+}
