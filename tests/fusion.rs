@@ -9,7 +9,7 @@ use flowdepth::Error;
 use flowdepth::camera::{relative_pose, rotation_error_deg};
 use flowdepth::eval::fusion_data::{PoseNoise, perturb_frames};
 use flowdepth::flow::builtin::{BuiltinFlow, Preset};
-use flowdepth::flow::supplied::SuppliedFlows;
+use flowdepth::flow::supplied::{FlowDir, SuppliedFlows};
 use flowdepth::flow::{FlowProvider, PosePrior};
 use flowdepth::fusion::classical::ClassicalFusion;
 use flowdepth::fusion::onnx::{OnnxFusion, OnnxFusionOptions};
@@ -379,6 +379,36 @@ fn a_supplied_flow_no_pair_takes_is_refused_before_any_flow_is_computed() {
         let (r, computed) = supplied(pair);
         assert!(r.is_ok() && computed == taken.len() - 1, "{pair:?}: {:?} with {computed} of {} flows computed", r.err(), taken.len());
     }
+}
+
+/// A folder of flows missing the last target's file ends the run before any target is
+/// computed, naming the file.
+#[test]
+fn a_flow_folder_missing_a_pair_is_refused_before_any_target() {
+    let (frames, _) = room(6);
+    let opts = options(FusionMode::Classical);
+    let centres = opts.centres(&frames);
+    let pairs: Vec<(usize, usize)> = (0..frames.len()).flat_map(|t| opts.sources(&centres, t).frames().map(move |s| (t, s)).collect::<Vec<_>>()).collect();
+    let targets: std::collections::BTreeSet<usize> = pairs.iter().map(|p| p.0).collect();
+    assert!(targets.len() >= 3, "the test needs several targets: {pairs:?}");
+    let dir = tempfile::tempdir().unwrap();
+    let (&missing, written) = pairs.split_last().unwrap();
+    for &(t, s) in written {
+        let prior = PosePrior { k_target: frames[t].intrinsics, k_source: frames[s].intrinsics, t_ts: relative_pose(&frames[t].c2w, &frames[s].c2w) };
+        let flow = BuiltinFlow::new(Preset::Fast).flow(&frames, t, s, &prior).unwrap();
+        flowdepth::io::write_flow(dir.path().join(format!("{}_{}.npy", frames[t].name, frames[s].name)), &flow).unwrap();
+    }
+    let external = BTreeMap::new();
+    let request = Request { frames: &frames, targets: None, options: &opts, external: &external, stop: Stop::default() };
+    let flows = FlowDir { dir: dir.path().to_path_buf() };
+    let mut handed = 0;
+    let r = flowdepth::pipeline::estimate_each(&request, &flows, &Fusions::new(None), |_| {
+        handed += 1;
+        Ok(())
+    });
+    let stem = format!("{}_{}", frames[missing.0].name, frames[missing.1].name);
+    assert!(matches!(&r, Err(Error::File { message, .. }) if message.contains(&format!("expected {stem}.flo"))), "{r:?}");
+    assert_eq!(handed, 0, "targets computed before the refusal");
 }
 
 /// `estimate_each` hands each target's result on before the next target's flows start (so

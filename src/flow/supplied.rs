@@ -19,20 +19,32 @@ pub struct FlowDir {
     pub dir: PathBuf,
 }
 
-impl FlowProvider for FlowDir {
-    fn flow(&self, frames: &[Frame], target: usize, source: usize, _prior: &PosePrior) -> Result<FlowField> {
+impl FlowDir {
+    /// The file of the pair's flow, or an error naming the files it looked for.
+    fn file(&self, frames: &[Frame], target: usize, source: usize) -> Result<PathBuf> {
         let stem = format!("{}_{}", frames[target].name, frames[source].name);
         let candidates = FLOW_EXTENSIONS.map(|ext| self.dir.join(format!("{stem}.{ext}")));
-        match candidates.iter().find(|p| p.is_file()) {
-            Some(path) => read_flow(path),
-            None => Err(Error::file(
+        candidates.into_iter().find(|p| p.is_file()).ok_or_else(|| {
+            Error::file(
                 self.dir.join(&stem),
                 format!(
                     "no flow for {} -> {}: expected {stem}.flo, {stem}.npy or {stem}.png in this folder",
                     frames[target].name, frames[source].name
                 ),
-            )),
-        }
+            )
+        })
+    }
+}
+
+impl FlowProvider for FlowDir {
+    fn flow(&self, frames: &[Frame], target: usize, source: usize, _prior: &PosePrior) -> Result<FlowField> {
+        read_flow(&self.file(frames, target, source)?)
+    }
+
+    /// Every pair's file is there before any is read (a missing one would otherwise end
+    /// the run after the targets before it were computed).
+    fn check_pairs(&self, frames: &[Frame], pairs: &[(usize, usize)]) -> Result<()> {
+        pairs.iter().try_for_each(|&(t, s)| self.file(frames, t, s).map(drop))
     }
 }
 
