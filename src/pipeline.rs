@@ -411,8 +411,9 @@ pub fn estimate_each<T>(request: &Request, flows: &dyn FlowProvider, fusions: &F
             (target, sources, further)
         })
         .collect();
-    let pairs: Vec<(usize, usize)> = plan.iter().flat_map(|(t, sources, further)| sources.frames().chain(further.iter().copied()).map(|s| (*t, s))).collect();
-    flows.check_pairs(request.frames, &pairs)?;
+    let source_pairs: Vec<(usize, usize)> = plan.iter().flat_map(|(t, sources, _)| sources.frames().map(|s| (*t, s))).collect();
+    let further_pairs: Vec<(usize, usize)> = plan.iter().flat_map(|(t, _, further)| further.iter().map(|&s| (*t, s))).collect();
+    flows.check_pairs(request.frames, &source_pairs, &further_pairs)?;
     plan.into_iter()
         .map(|(target, sources, scale_frames)| {
             let external = request.external.get(&target).map_or(&[][..], Vec::as_slice);

@@ -234,7 +234,7 @@ fn cases() -> Vec<Case> {
         json_case("flow to a frame that is not a source", with(base(), |r| {
             r["targets"] = json!([2]);
             r["flows"] = json!([{"target": 2, "source": 1, "flow": {"data": f32_b64(&vec![0.0; w * h * 2]), "width": w, "height": h}}]);
-        }), 400, &["flows", "the flow '002' -> '001' would not be used: target '002' takes the flows to '000' (its sources"]),
+        }), 400, &["flows", "the flow '002' -> '001' would not be used: the sources of target '002' are '000'"]),
         json_case("flow with NaN", with(base(), |r| {
             r["targets"] = json!([2]);
             let mut flow = vec![0.0f32; w * h * 2];

@@ -367,10 +367,10 @@ fn a_supplied_flow_no_pair_takes_is_refused_before_any_flow_is_computed() {
         let r = estimate(&request, &flows, &Fusions::new(None));
         (r.map_err(|e| e.to_string()), fallback.0.into_inner())
     };
-    let names: Vec<String> = taken.iter().map(|&s| format!("'{}'", frames[s].name)).collect();
+    let names = |of: &mut dyn Iterator<Item = usize>| of.map(|s| format!("'{}'", frames[s].name)).collect::<Vec<_>>().join(", ");
     let (t, s) = (&frames[4].name, &frames[idle].name);
     let (r, computed) = supplied((4, idle));
-    assert_eq!(r.err(), Some(format!("flows: the flow '{t}' -> '{s}' would not be used: target '{t}' takes the flows to {} (its sources, then any frames fitting its poses' scale)", names.join(", "))));
+    assert_eq!(r.err(), Some(format!("flows: the flow '{t}' -> '{s}' would not be used: the sources of target '{t}' are {}, and the frames fitting its poses' scale {}", names(&mut sources.frames()), names(&mut further.iter().copied()))));
     assert_eq!(computed, 0, "flows computed before the refusal");
     let (r, computed) = supplied((idle, 4));
     assert!(r.as_ref().is_err_and(|e| e.ends_with(&format!("'{s}' is not a target of this request"))) && computed == 0, "{r:?} after {computed} flows");
@@ -409,6 +409,16 @@ fn a_flow_folder_missing_a_pair_is_refused_before_any_target() {
     let stem = format!("{}_{}", frames[missing.0].name, frames[missing.1].name);
     assert!(matches!(&r, Err(Error::File { message, .. }) if message.contains(&format!("expected {stem}.flo"))), "{r:?}");
     assert_eq!(handed, 0, "targets computed before the refusal");
+    // The sources' files are what a run needs: a further frame's, fitting the poses'
+    // scale, only leaves the fit where it is missing.
+    let (t, s) = missing;
+    let prior = PosePrior { k_target: frames[t].intrinsics, k_source: frames[s].intrinsics, t_ts: relative_pose(&frames[t].c2w, &frames[s].c2w) };
+    flowdepth::io::write_flow(dir.path().join(format!("{stem}.npy")), &BuiltinFlow::new(Preset::Fast).flow(&frames, t, s, &prior).unwrap()).unwrap();
+    let fitting = Options { scale_from: ScaleFrom::Poses, ..opts };
+    assert!(!fitting.scale_frames(&centres, t, &fitting.sources(&centres, t)).is_empty(), "the test needs a further frame");
+    let request = Request { options: &fitting, ..request };
+    let results = estimate(&request, &flows, &Fusions::new(None)).unwrap();
+    assert_eq!(results.len(), targets.len());
 }
 
 /// `estimate_each` hands each target's result on before the next target's flows start (so

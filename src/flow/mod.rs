@@ -59,9 +59,10 @@ pub trait FlowProvider: Sync {
     fn flow(&self, frames: &[Frame], target: usize, source: usize, prior: &PosePrior) -> Result<FlowField>;
 
     /// Told, before any flow is computed, every (target, source) pair the pipeline will ask
-    /// for: a provider holding flows it would not be asked for says so
-    /// ([`supplied::SuppliedFlows`]).
-    fn check_pairs(&self, _frames: &[Frame], _pairs: &[(usize, usize)]) -> Result<()> {
+    /// for: the targets' `sources` (a failed one fails its target) and the `further` frames
+    /// fitting their poses' scale (a failed one only leaves the fit). A provider holding
+    /// flows no pair takes, or missing a source's, says so ([`supplied`]).
+    fn check_pairs(&self, _frames: &[Frame], _sources: &[(usize, usize)], _further: &[(usize, usize)]) -> Result<()> {
         Ok(())
     }
 }

@@ -41,10 +41,10 @@ impl FlowProvider for FlowDir {
         read_flow(&self.file(frames, target, source)?)
     }
 
-    /// Every pair's file is there before any is read (a missing one would otherwise end
-    /// the run after the targets before it were computed).
-    fn check_pairs(&self, frames: &[Frame], pairs: &[(usize, usize)]) -> Result<()> {
-        pairs.iter().try_for_each(|&(t, s)| self.file(frames, t, s).map(drop))
+    /// Every source's file is there before any is read (a missing one would otherwise end
+    /// the run after the targets before it were computed); a further frame's may be missing.
+    fn check_pairs(&self, frames: &[Frame], sources: &[(usize, usize)], _further: &[(usize, usize)]) -> Result<()> {
+        sources.iter().try_for_each(|&(t, s)| self.file(frames, t, s).map(drop))
     }
 }
 
@@ -71,16 +71,19 @@ impl FlowProvider for SuppliedFlows<'_> {
 
     /// A flow the client sent for a pair the pipeline will not compute would be lost: the
     /// first one (in pair order) is an error.
-    fn check_pairs(&self, frames: &[Frame], pairs: &[(usize, usize)]) -> Result<()> {
-        let Some(&(t, s)) = self.flows.keys().find(|pair| !pairs.contains(pair)) else {
+    fn check_pairs(&self, frames: &[Frame], sources: &[(usize, usize)], further: &[(usize, usize)]) -> Result<()> {
+        let Some(&(t, s)) = self.flows.keys().find(|pair| !sources.contains(pair) && !further.contains(pair)) else {
             return Ok(());
         };
         let name = |i: usize| &frames[i].name;
-        let taken: Vec<String> = pairs.iter().filter(|p| p.0 == t).map(|p| format!("'{}'", name(p.1))).collect();
-        let why = if taken.is_empty() {
+        let of_t = |pairs: &[(usize, usize)]| -> Vec<String> { pairs.iter().filter(|p| p.0 == t).map(|p| format!("'{}'", name(p.1))).collect() };
+        let (own, fitting) = (of_t(sources), of_t(further));
+        let why = if own.is_empty() {
             format!("'{}' is not a target of this request", name(t))
+        } else if fitting.is_empty() {
+            format!("the sources of target '{}' are {}", name(t), own.join(", "))
         } else {
-            format!("target '{}' takes the flows to {} (its sources, then any frames fitting its poses' scale)", name(t), taken.join(", "))
+            format!("the sources of target '{}' are {}, and the frames fitting its poses' scale {}", name(t), own.join(", "), fitting.join(", "))
         };
         Err(Error::invalid("flows", format!("the flow '{}' -> '{}' would not be used: {why}", name(t), name(s))))
     }
