@@ -343,6 +343,12 @@ fn past_its_deadline_or_abandoned_an_estimate_stops_computing() {
     assert!(asked < pairs, "{asked} of {pairs} flows were computed");
 }
 
+/// The built-in (fast) flow `frames[t]` -> `frames[s]`, with the prior of their poses.
+fn pair_flow(frames: &[Frame], t: usize, s: usize) -> FlowField {
+    let prior = PosePrior { k_target: frames[t].intrinsics, k_source: frames[s].intrinsics, t_ts: relative_pose(&frames[t].c2w, &frames[s].c2w) };
+    BuiltinFlow::new(Preset::Fast).flow(frames, t, s, &prior).unwrap()
+}
+
 /// A flow the client sent for a pair the pipeline will not compute is refused before any
 /// flow is computed, not after the whole request; the pairs it computes include the
 /// further frames that fit the poses' scale.
@@ -360,9 +366,7 @@ fn a_supplied_flow_no_pair_takes_is_refused_before_any_flow_is_computed() {
     let external = BTreeMap::new();
     let supplied = |pair: (usize, usize)| {
         let fallback = SlowFlows(Default::default());
-        let prior = PosePrior { k_target: frames[pair.0].intrinsics, k_source: frames[pair.1].intrinsics, t_ts: relative_pose(&frames[pair.0].c2w, &frames[pair.1].c2w) };
-        let flow = BuiltinFlow::new(Preset::Fast).flow(&frames, pair.0, pair.1, &prior).unwrap();
-        let flows = SuppliedFlows::new(BTreeMap::from([(pair, flow)]), &fallback);
+        let flows = SuppliedFlows::new(BTreeMap::from([(pair, pair_flow(&frames, pair.0, pair.1))]), &fallback);
         let request = Request { frames: &frames, targets: Some(&[4]), options: &opts, external: &external, stop: Stop::default() };
         let r = estimate(&request, &flows, &Fusions::new(None));
         (r.map_err(|e| e.to_string()), fallback.0.into_inner())
@@ -382,7 +386,7 @@ fn a_supplied_flow_no_pair_takes_is_refused_before_any_flow_is_computed() {
 }
 
 /// A folder of flows missing the last target's file ends the run before any target is
-/// computed, naming the file.
+/// computed, naming the file; a further frame's missing file only leaves the fit.
 #[test]
 fn a_flow_folder_missing_a_pair_is_refused_before_any_target() {
     let (frames, _) = room(6);
@@ -393,11 +397,8 @@ fn a_flow_folder_missing_a_pair_is_refused_before_any_target() {
     assert!(targets.len() >= 3, "the test needs several targets: {pairs:?}");
     let dir = tempfile::tempdir().unwrap();
     let (&missing, written) = pairs.split_last().unwrap();
-    for &(t, s) in written {
-        let prior = PosePrior { k_target: frames[t].intrinsics, k_source: frames[s].intrinsics, t_ts: relative_pose(&frames[t].c2w, &frames[s].c2w) };
-        let flow = BuiltinFlow::new(Preset::Fast).flow(&frames, t, s, &prior).unwrap();
-        flowdepth::io::write_flow(dir.path().join(format!("{}_{}.npy", frames[t].name, frames[s].name)), &flow).unwrap();
-    }
+    let write = |(t, s): (usize, usize)| flowdepth::io::write_flow(dir.path().join(format!("{}_{}.npy", frames[t].name, frames[s].name)), &pair_flow(&frames, t, s)).unwrap();
+    written.iter().copied().for_each(write);
     let external = BTreeMap::new();
     let request = Request { frames: &frames, targets: None, options: &opts, external: &external, stop: Stop::default() };
     let flows = FlowDir { dir: dir.path().to_path_buf() };
@@ -411,10 +412,9 @@ fn a_flow_folder_missing_a_pair_is_refused_before_any_target() {
     assert_eq!(handed, 0, "targets computed before the refusal");
     // The sources' files are what a run needs: a further frame's, fitting the poses'
     // scale, only leaves the fit where it is missing.
-    let (t, s) = missing;
-    let prior = PosePrior { k_target: frames[t].intrinsics, k_source: frames[s].intrinsics, t_ts: relative_pose(&frames[t].c2w, &frames[s].c2w) };
-    flowdepth::io::write_flow(dir.path().join(format!("{stem}.npy")), &BuiltinFlow::new(Preset::Fast).flow(&frames, t, s, &prior).unwrap()).unwrap();
+    write(missing);
     let fitting = Options { scale_from: ScaleFrom::Poses, ..opts };
+    let t = missing.0;
     assert!(!fitting.scale_frames(&centres, t, &fitting.sources(&centres, t)).is_empty(), "the test needs a further frame");
     let request = Request { options: &fitting, ..request };
     let results = estimate(&request, &flows, &Fusions::new(None)).unwrap();
