@@ -635,14 +635,17 @@ fn check_external(frames: &[Frame], target: usize, proposals: &[ExternalProposal
     Ok(())
 }
 
+/// Why a `width` x `height` flow cannot be `target`'s, if it cannot.
+pub(crate) fn flow_size_mismatch(width: usize, height: usize, target: &Frame) -> Option<String> {
+    let (w, h) = (target.image.width, target.image.height);
+    ((width, height) != (w, h)).then(|| format!("flow is {width}x{height} but frame '{}' is {w}x{h}", target.name))
+}
+
 /// A flow must have the target's size and finite values.
 fn check_flow(flow: &FlowField, target: &Frame, source: &Frame) -> Result<()> {
     let field = format!("flow[{} -> {}]", target.name, source.name);
-    if !flow.same_size(&target.image) {
-        return Err(Error::invalid(
-            field,
-            format!("flow is {}x{} but frame '{}' is {}x{}", flow.width, flow.height, target.name, target.image.width, target.image.height),
-        ));
+    if let Some(message) = flow_size_mismatch(flow.width, flow.height, target) {
+        return Err(Error::invalid(field, message));
     }
     if let Some(i) = flow.data.iter().position(|uv| !(uv[0].is_finite() && uv[1].is_finite())) {
         return Err(Error::invalid(

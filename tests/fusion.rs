@@ -385,6 +385,12 @@ fn a_supplied_flow_no_pair_takes_is_refused_before_any_flow_is_computed() {
     }
 }
 
+/// Every (target, source) pair of the window under `opts`, targets in order.
+fn source_pairs(frames: &[Frame], opts: &Options) -> Vec<(usize, usize)> {
+    let centres = opts.centres(frames);
+    (0..frames.len()).flat_map(|t| opts.sources(&centres, t).frames().map(move |s| (t, s)).collect::<Vec<_>>()).collect()
+}
+
 /// A folder of flows missing the last target's file ends the run before any target is
 /// computed, naming the file; a further frame's missing file only leaves the fit.
 #[test]
@@ -392,7 +398,7 @@ fn a_flow_folder_missing_a_pair_is_refused_before_any_target() {
     let (frames, _) = room(6);
     let opts = options(FusionMode::Classical);
     let centres = opts.centres(&frames);
-    let pairs: Vec<(usize, usize)> = (0..frames.len()).flat_map(|t| opts.sources(&centres, t).frames().map(move |s| (t, s)).collect::<Vec<_>>()).collect();
+    let pairs = source_pairs(&frames, &opts);
     let targets: std::collections::BTreeSet<usize> = pairs.iter().map(|p| p.0).collect();
     assert!(targets.len() >= 3, "the test needs several targets: {pairs:?}");
     let dir = tempfile::tempdir().unwrap();
@@ -419,6 +425,51 @@ fn a_flow_folder_missing_a_pair_is_refused_before_any_target() {
     let request = Request { options: &fitting, ..request };
     let results = estimate(&request, &flows, &Fusions::new(None)).unwrap();
     assert_eq!(results.len(), targets.len());
+}
+
+/// A folder of flows whose last pair's file is a flow of another size, in any of the three
+/// formats, ends the run before any target is computed, naming the file and both sizes; so
+/// does a further frame's file of the wrong size (one that is missing only leaves the fit).
+#[test]
+fn a_flow_folder_with_a_wrong_size_file_is_refused_before_any_target() {
+    let (frames, _) = room(6);
+    let opts = options(FusionMode::Classical);
+    let centres = opts.centres(&frames);
+    let pairs = source_pairs(&frames, &opts);
+    let (&last, _) = pairs.split_last().unwrap();
+    let name = |(t, s): (usize, usize), ext: &str| format!("{}_{}.{ext}", frames[t].name, frames[s].name);
+    let external = BTreeMap::new();
+    let (w, h) = (frames[0].image.width, frames[0].image.height);
+    let small: FlowField = Grid::filled(w - 1, h, [0.0, 0.0]);
+    let expected = format!("flow is {}x{h} but frame '{}' is {w}x{h}", w - 1, frames[last.0].name);
+    let refused = |dir: &std::path::Path, options: &Options, file: &str| {
+        let request = Request { frames: &frames, targets: None, options, external: &external, stop: Stop::default() };
+        let mut handed = 0;
+        let r = flowdepth::pipeline::estimate_each(&request, &FlowDir { dir: dir.to_path_buf() }, &Fusions::new(None), |_| {
+            handed += 1;
+            Ok(())
+        });
+        assert!(matches!(&r, Err(Error::File { path, message }) if path.ends_with(file) && message == &expected), "{file}: {r:?}");
+        assert_eq!(handed, 0, "{file}: targets computed before the refusal");
+    };
+    for ext in ["flo", "npy", "png"] {
+        let dir = tempfile::tempdir().unwrap();
+        for &pair in &pairs[..pairs.len() - 1] {
+            flowdepth::io::write_flow(dir.path().join(name(pair, "npy")), &pair_flow(&frames, pair.0, pair.1)).unwrap();
+        }
+        flowdepth::io::write_flow(dir.path().join(name(last, ext)), &small).unwrap();
+        refused(dir.path(), &opts, &name(last, ext));
+    }
+    // A further frame fitting the poses' scale: its file, where there is one, is checked too.
+    let dir = tempfile::tempdir().unwrap();
+    for &pair in &pairs {
+        flowdepth::io::write_flow(dir.path().join(name(pair, "npy")), &pair_flow(&frames, pair.0, pair.1)).unwrap();
+    }
+    let fitting = Options { scale_from: ScaleFrom::Poses, ..opts };
+    let t = last.0;
+    let further = *fitting.scale_frames(&centres, t, &fitting.sources(&centres, t)).first().expect("the test needs a further frame");
+    flowdepth::io::write_flow(dir.path().join(name((t, further), "flo")), &small).unwrap();
+    refused(dir.path(), &fitting, &name((t, further), "flo"));
 }
 
 /// `estimate_each` hands each target's result on before the next target's flows start (so

@@ -197,3 +197,34 @@ fn missing_and_malformed_files_name_the_path() {
     let err = kitti_flow::read_kitti_flow_png(&png).unwrap_err().to_string();
     assert!(err.ends_with("KITTI flow PNG must be 16-bit RGB, got L16"), "{err}");
 }
+
+/// `read_flow_size` reads only a flow file's header and length, and gives the size and the
+/// refusals (truncated data, wrong format, wrong colour type) that decoding the file gives.
+#[test]
+fn flow_sizes_from_headers_agree_with_the_decoders() {
+    let dir = tempfile::tempdir().unwrap();
+    let flow: FlowField = Grid { width: 7, height: 5, data: (0..35).map(|i| [i as f32 * 0.25, -(i as f32)]).collect() };
+    for ext in ["flo", "npy", "png"] {
+        let path = dir.path().join(format!("a_b.{ext}"));
+        flowdepth::io::write_flow(&path, &flow).unwrap();
+        assert_eq!(flowdepth::io::read_flow_size(&path).unwrap(), (7, 5), "{ext}");
+        let bytes = std::fs::read(&path).unwrap();
+        // Cut short: flo and npy know their data length from the header; a PNG's pixels are
+        // only checked when decoded, so its cut is within the header chunk.
+        let cut = if ext == "png" { 20 } else { bytes.len() - 8 };
+        std::fs::write(&path, &bytes[..cut]).unwrap();
+        let sized = flowdepth::io::read_flow_size(&path).unwrap_err().to_string();
+        let decoded = flowdepth::io::read_flow(&path).unwrap_err().to_string();
+        assert!(sized.starts_with(&format!("{}: ", path.display())), "{sized}");
+        if ext == "png" {
+            assert!(sized.contains("not a valid PNG") && decoded.contains("not a valid PNG"), "{sized} / {decoded}");
+        } else {
+            assert_eq!(sized, decoded, "{ext}: the same refusal");
+        }
+    }
+    let depth = fixture("kitti_stereo_2015/training/disp_occ_0/000046_10.png");
+    let err = flowdepth::io::read_flow_size(&depth).unwrap_err().to_string();
+    assert!(err.ends_with("KITTI flow PNG must be 16-bit RGB, got L16"), "{err}");
+    let urban = fixture("middlebury_flow/Urban/flow10.flo");
+    assert_eq!(flowdepth::io::read_flow_size(&urban).unwrap(), (640, 480));
+}

@@ -10,8 +10,8 @@ use std::path::PathBuf;
 use super::{FlowProvider, PosePrior};
 use crate::error::{Error, Result};
 use crate::grid::FlowField;
-use crate::io::{FLOW_EXTENSIONS, read_flow};
-use crate::pipeline::Frame;
+use crate::io::{FLOW_EXTENSIONS, read_flow, read_flow_size};
+use crate::pipeline::{Frame, flow_size_mismatch};
 
 /// A folder of client-supplied flows, one file per (target, source) pair.
 #[derive(Debug, Clone)]
@@ -41,10 +41,17 @@ impl FlowProvider for FlowDir {
         read_flow(&self.file(frames, target, source)?)
     }
 
-    /// Every source's file is there before any is read (a missing one would otherwise end
-    /// the run after the targets before it were computed); a further frame's may be missing.
-    fn check_pairs(&self, frames: &[Frame], sources: &[(usize, usize)], _further: &[(usize, usize)]) -> Result<()> {
-        sources.iter().try_for_each(|&(t, s)| self.file(frames, t, s).map(drop))
+    /// Every source's file is there, and every file found (a further frame's may be
+    /// missing) is a flow of its target's size by its header, before any is read (a bad
+    /// one would otherwise end the run after the targets before it were computed).
+    fn check_pairs(&self, frames: &[Frame], sources: &[(usize, usize)], further: &[(usize, usize)]) -> Result<()> {
+        let check = |&(t, s): &(usize, usize)| -> Result<()> {
+            let path = self.file(frames, t, s)?;
+            let (width, height) = read_flow_size(&path)?;
+            flow_size_mismatch(width, height, &frames[t]).map_or(Ok(()), |message| Err(Error::file(&path, message)))
+        };
+        sources.iter().try_for_each(check)?;
+        further.iter().filter(|&&(t, s)| self.file(frames, t, s).is_ok()).try_for_each(check)
     }
 }
 

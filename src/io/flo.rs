@@ -18,12 +18,14 @@ const UNKNOWN_THRESHOLD: f32 = 1e9;
 /// What unknown flow is written as (Middlebury's UNKNOWN_FLOW).
 const UNKNOWN: f32 = 1e10;
 
-/// Decodes `.flo` bytes; unknown flow (|u| or |v| > 1e9) becomes (NaN, NaN).
-pub fn decode_flo(bytes: &[u8]) -> Result<FlowField, String> {
-    if bytes.len() < HEADER {
-        return Err(format!("truncated: expected at least {HEADER} bytes of .flo header, got {}", bytes.len()));
+/// The (width, height) of a `.flo` file of `file_len` bytes from its first bytes `head`
+/// (the header; the data need not be there), with the checks of [`decode_flo`] but on the
+/// values.
+pub fn flo_size(head: &[u8], file_len: usize) -> Result<(usize, usize), String> {
+    if head.len() < HEADER {
+        return Err(format!("truncated: expected at least {HEADER} bytes of .flo header, got {}", head.len()));
     }
-    let word = |i: usize| [bytes[i], bytes[i + 1], bytes[i + 2], bytes[i + 3]];
+    let word = |i: usize| [head[i], head[i + 1], head[i + 2], head[i + 3]];
     let tag = f32::from_le_bytes(word(0));
     if tag != TAG {
         return Err(format!("not a .flo file: bad tag {tag}"));
@@ -33,7 +35,13 @@ pub fn decode_flo(bytes: &[u8]) -> Result<FlowField, String> {
         return Err(format!("absurd size {width}x{height}"));
     };
     check_size(w, h)?;
-    check_len(HEADER + w * h * 8, bytes.len())?;
+    check_len(HEADER + w * h * 8, file_len)?;
+    Ok((w, h))
+}
+
+/// Decodes `.flo` bytes; unknown flow (|u| or |v| > 1e9) becomes (NaN, NaN).
+pub fn decode_flo(bytes: &[u8]) -> Result<FlowField, String> {
+    let (w, h) = flo_size(bytes, bytes.len())?;
     let values: Vec<f32> = f32s(&bytes[HEADER..], true).collect();
     let flow = values
         .chunks_exact(2)

@@ -6,9 +6,11 @@
 //! the range to [-512, 511.984] px. Invalid pixels decode to (NaN, NaN) with valid =
 //! false, and are written as (0, 0, 0) whatever their flow.
 
+use std::io::Cursor;
 use std::path::Path;
 
-use ::image::{DynamicImage, Rgb};
+use ::image::codecs::png::PngDecoder;
+use ::image::{ColorType, DynamicImage, ImageDecoder, Rgb};
 
 use super::{decode_png, encode_png, read_with, write_with};
 use crate::grid::{FlowField, Grid};
@@ -16,11 +18,27 @@ use crate::grid::{FlowField, Grid};
 const OFFSET: f32 = 32768.0;
 const STEPS_PER_PIXEL: f32 = 64.0;
 
+fn not_rgb16(color: ColorType) -> String {
+    format!("KITTI flow PNG must be 16-bit RGB, got {color:?}")
+}
+
+/// The (width, height) of a KITTI flow PNG from its first bytes `head` (its header chunks;
+/// the pixels need not be there), with the checks of [`decode_kitti_flow_png`] but on the
+/// pixels.
+pub fn kitti_flow_png_size(head: &[u8]) -> Result<(usize, usize), String> {
+    let decoder = PngDecoder::new(Cursor::new(head)).map_err(|e| format!("not a valid PNG: {e}"))?;
+    if decoder.color_type() != ColorType::Rgb16 {
+        return Err(not_rgb16(decoder.color_type()));
+    }
+    let (width, height) = decoder.dimensions();
+    Ok((width as usize, height as usize))
+}
+
 /// Decodes a KITTI flow PNG to the flow and its validity mask.
 pub fn decode_kitti_flow_png(bytes: &[u8]) -> Result<(FlowField, Grid<bool>), String> {
     let image = match decode_png(bytes)? {
         DynamicImage::ImageRgb16(image) => image,
-        other => return Err(format!("KITTI flow PNG must be 16-bit RGB, got {:?}", other.color())),
+        other => return Err(not_rgb16(other.color())),
     };
     let (width, height) = (image.width() as usize, image.height() as usize);
     let to_px = |v: u16| (v as f32 - OFFSET) / STEPS_PER_PIXEL;

@@ -118,6 +118,31 @@ pub fn read_flow(path: impl AsRef<Path>) -> Result<FlowField> {
     }
 }
 
+/// The (width, height) of a flow file (see [`read_flow`]) from its header and length alone,
+/// with every check [`read_flow`] makes but those on the values: cheap enough to check a
+/// folder of flows before any is used.
+pub fn read_flow_size(path: impl AsRef<Path>) -> Result<(usize, usize)> {
+    use std::io::Read;
+    let path = path.as_ref();
+    let open_error = |e: std::io::Error| match e.kind() {
+        std::io::ErrorKind::NotFound => Error::file(path, "file not found"),
+        _ => Error::file(path, e),
+    };
+    let file = std::fs::File::open(path).map_err(open_error)?;
+    let file_len = file.metadata().map_err(open_error)?.len() as usize;
+    // The longest header read: an NPY dict or a PNG's chunks before its pixels.
+    const HEAD: u64 = 1 << 20;
+    let mut head = Vec::new();
+    file.take(HEAD).read_to_end(&mut head).map_err(open_error)?;
+    match extension(path).as_str() {
+        "flo" => flo::flo_size(&head, file_len),
+        "npy" => npy::npy_flow_size(&head, file_len),
+        "png" => kitti_flow::kitti_flow_png_size(&head),
+        _ => return Err(unknown_flow_extension(path)),
+    }
+    .map_err(|message| Error::file(path, message))
+}
+
 /// Writes a flow file by its extension (see [`FLOW_EXTENSIONS`]); in a KITTI PNG the
 /// non-finite pixels are marked invalid.
 pub fn write_flow(path: impl AsRef<Path>, flow: &FlowField) -> Result<()> {

@@ -128,9 +128,12 @@ fn py_shape(dims: &[String]) -> String {
     }
 }
 
-/// Decodes an array of shape (H, W, *trailing) to (width, height, values).
-fn decode_raster(bytes: &[u8], trailing: &[usize]) -> Result<(usize, usize, Vec<f32>), String> {
+/// The width, height and dtype of an array of shape (H, W, *trailing) from its header (in
+/// `bytes`, which may end before the data), checked against `data_len`, the bytes after it;
+/// and the header's length.
+fn raster_layout(bytes: &[u8], data_len: impl FnOnce(usize) -> usize, trailing: &[usize]) -> Result<(usize, usize, Dtype, usize), String> {
     let (dict, data) = split_header(bytes)?;
+    let header_len = bytes.len() - data.len();
     let (dtype, shape) = parse_header(dict)?;
     let (height, width) = match shape.as_slice() {
         [h, w, rest @ ..] if rest == trailing => (*h, *w),
@@ -143,8 +146,21 @@ fn decode_raster(bytes: &[u8], trailing: &[usize]) -> Result<(usize, usize, Vec<
     };
     check_size(width, height)?;
     let channels: usize = trailing.iter().product();
-    check_len(width * height * channels * dtype.bytes, data.len())?;
-    Ok((width, height, dtype.values(data)))
+    check_len(width * height * channels * dtype.bytes, data_len(header_len))?;
+    Ok((width, height, dtype, header_len))
+}
+
+/// Decodes an array of shape (H, W, *trailing) to (width, height, values).
+fn decode_raster(bytes: &[u8], trailing: &[usize]) -> Result<(usize, usize, Vec<f32>), String> {
+    let (width, height, dtype, header_len) = raster_layout(bytes, |header| bytes.len() - header, trailing)?;
+    Ok((width, height, dtype.values(&bytes[header_len..])))
+}
+
+/// The (width, height) of an (H, W, 2) flow file of `file_len` bytes from its first bytes
+/// `head` (the header; the data need not be there), with the checks of [`decode_npy_flow`]
+/// but on the values.
+pub fn npy_flow_size(head: &[u8], file_len: usize) -> Result<(usize, usize), String> {
+    raster_layout(head, |header| file_len.saturating_sub(header), &[2]).map(|(w, h, _, _)| (w, h))
 }
 
 /// A version 1.0 file: preamble, the header `dict` padded to a multiple of 64 bytes, data.
