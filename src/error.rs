@@ -51,6 +51,14 @@ impl Error {
     pub fn file(path: impl Into<PathBuf>, message: impl std::fmt::Display) -> Self {
         Error::File { path: path.into(), message: message.to_string() }
     }
+
+    /// A failure to read `path`: "file not found" where it is missing.
+    pub fn read(path: impl Into<PathBuf>, e: std::io::Error) -> Self {
+        match e.kind() {
+            std::io::ErrorKind::NotFound => Error::file(path, "file not found"),
+            _ => Error::file(path, e),
+        }
+    }
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;

@@ -82,10 +82,7 @@ fn read_depth_file(path: &Path, scale: Option<f32>, field: &str) -> Result<Scala
 /// Reads and validates a manifest and decodes its images. Every error names the file
 /// and, inside the manifest, the field.
 pub fn load_window(path: &Path) -> Result<Window> {
-    let bytes = std::fs::read(path).map_err(|e| match e.kind() {
-        std::io::ErrorKind::NotFound => Error::file(path, "file not found"),
-        _ => Error::file(path, e),
-    })?;
+    let bytes = std::fs::read(path).map_err(|e| Error::read(path, e))?;
     let manifest: ManifestFile = from_json(&bytes).map_err(|e| Error::file(path, e))?;
     let base = path.parent().unwrap_or(Path::new("."));
     let in_manifest = |e: Error| match e {

@@ -45,13 +45,12 @@ impl FlowProvider for FlowDir {
     /// missing) is a flow of its target's size by its header, before any is read (a bad
     /// one would otherwise end the run after the targets before it were computed).
     fn check_pairs(&self, frames: &[Frame], sources: &[(usize, usize)], further: &[(usize, usize)]) -> Result<()> {
-        let check = |&(t, s): &(usize, usize)| -> Result<()> {
-            let path = self.file(frames, t, s)?;
+        let check = |t: usize, path: PathBuf| -> Result<()> {
             let (width, height) = read_flow_size(&path)?;
             flow_size_mismatch(width, height, &frames[t]).map_or(Ok(()), |message| Err(Error::file(&path, message)))
         };
-        sources.iter().try_for_each(check)?;
-        further.iter().filter(|&&(t, s)| self.file(frames, t, s).is_ok()).try_for_each(check)
+        sources.iter().try_for_each(|&(t, s)| check(t, self.file(frames, t, s)?))?;
+        further.iter().filter_map(|&(t, s)| Some((t, self.file(frames, t, s).ok()?))).try_for_each(|(t, path)| check(t, path))
     }
 }
 

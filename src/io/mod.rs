@@ -67,10 +67,7 @@ fn f32s(bytes: &[u8], little_endian: bool) -> impl Iterator<Item = f32> + '_ {
 
 /// Reads the file at `path` and decodes it; every failure becomes [`Error::file`].
 fn read_with<T>(path: &Path, decode: impl FnOnce(&[u8]) -> Result<T, String>) -> Result<T> {
-    let bytes = std::fs::read(path).map_err(|e| match e.kind() {
-        std::io::ErrorKind::NotFound => Error::file(path, "file not found"),
-        _ => Error::file(path, e),
-    })?;
+    let bytes = std::fs::read(path).map_err(|e| Error::read(path, e))?;
     decode(&bytes).map_err(|message| Error::file(path, message))
 }
 
@@ -124,16 +121,12 @@ pub fn read_flow(path: impl AsRef<Path>) -> Result<FlowField> {
 pub fn read_flow_size(path: impl AsRef<Path>) -> Result<(usize, usize)> {
     use std::io::Read;
     let path = path.as_ref();
-    let open_error = |e: std::io::Error| match e.kind() {
-        std::io::ErrorKind::NotFound => Error::file(path, "file not found"),
-        _ => Error::file(path, e),
-    };
-    let file = std::fs::File::open(path).map_err(open_error)?;
-    let file_len = file.metadata().map_err(open_error)?.len() as usize;
+    let file = std::fs::File::open(path).map_err(|e| Error::read(path, e))?;
+    let file_len = file.metadata().map_err(|e| Error::read(path, e))?.len() as usize;
     // The longest header read: an NPY dict or a PNG's chunks before its pixels.
     const HEAD: u64 = 1 << 20;
     let mut head = Vec::new();
-    file.take(HEAD).read_to_end(&mut head).map_err(open_error)?;
+    file.take(HEAD).read_to_end(&mut head).map_err(|e| Error::read(path, e))?;
     match extension(path).as_str() {
         "flo" => flo::flo_size(&head, file_len),
         "npy" => npy::npy_flow_size(&head, file_len),

@@ -45,10 +45,7 @@ pub const EARTH_RADIUS_M: f64 = 6378137.0;
 /// `key: numbers` lines of a KITTI calibration file (lines that are not all numbers, like
 /// `calib_time`, are left out).
 pub fn read_calib(path: &Path) -> Result<BTreeMap<String, Vec<f64>>> {
-    let text = std::fs::read_to_string(path).map_err(|e| match e.kind() {
-        std::io::ErrorKind::NotFound => Error::file(path, "file not found"),
-        _ => Error::file(path, e),
-    })?;
+    let text = std::fs::read_to_string(path).map_err(|e| Error::read(path, e))?;
     Ok(text
         .lines()
         .filter_map(|line| {

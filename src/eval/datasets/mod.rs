@@ -149,10 +149,7 @@ pub fn register_depth(depth: &ScalarMap, from: &Intrinsics, to: &Intrinsics, wid
 
 /// Whitespace-separated numbers of a text file.
 pub(crate) fn numbers(path: &Path) -> Result<Vec<f64>> {
-    let text = std::fs::read_to_string(path).map_err(|e| match e.kind() {
-        std::io::ErrorKind::NotFound => Error::file(path, "file not found"),
-        _ => Error::file(path, e),
-    })?;
+    let text = std::fs::read_to_string(path).map_err(|e| Error::read(path, e))?;
     text.split_whitespace()
         .map(|t| t.parse::<f64>().map_err(|_| Error::file(path, format!("'{t}' is not a number"))))
         .collect()

@@ -54,10 +54,7 @@ pub fn intrinsics_for(root: &Path) -> Intrinsics {
 
 /// The non-comment lines of a TUM list: (timestamp, its text, the other fields).
 fn read_list(path: &Path, fields: usize) -> Result<Vec<(f64, String, Vec<String>)>> {
-    let text = std::fs::read_to_string(path).map_err(|e| match e.kind() {
-        std::io::ErrorKind::NotFound => Error::file(path, "file not found"),
-        _ => Error::file(path, e),
-    })?;
+    let text = std::fs::read_to_string(path).map_err(|e| Error::read(path, e))?;
     text.lines()
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty() && !l.trim_start().starts_with('#'))
