@@ -15,12 +15,14 @@
 //! `../shared/data`).
 use std::path::PathBuf;
 
+use flowdepth::bench::flow::score;
 use flowdepth::camera::relative_pose;
 use flowdepth::eval::datasets::{Sequence, icl_nuim, seven_scenes};
 use flowdepth::flow::builtin::{BuiltinFlow, Params, Preset};
 use flowdepth::flow::{FlowEstimator, PosePrior};
 use flowdepth::grid::{FlowField, Grid, RgbImage};
 use flowdepth::select::select_sources;
+use flowdepth::synthetic::rigid_flow;
 use nalgebra::{Matrix3, Point3, Vector3};
 
 /// Grey level at (x, y), bilinear; `None` outside the image.
@@ -35,47 +37,48 @@ fn grey(image: &RgbImage, x: f64, y: f64) -> Option<f64> {
     Some((1.0 - ay) * ((1.0 - ax) * g(xi, yi) + ax * g(xi + 1, yi)) + ay * ((1.0 - ax) * g(xi, yi + 1) + ax * g(xi + 1, yi + 1)))
 }
 
-/// The rigid flow target -> source of the target's depth, where the source sees the point.
-fn rigid_flow(seq: &Sequence, t: usize, s: usize, frames: &[flowdepth::pipeline::Frame]) -> flowdepth::Result<Grid<Option<[f64; 2]>>> {
+/// The rigid flow target -> source of the target's depth ([`rigid_flow`]), kept where the
+/// source sees the point.
+fn visible_rigid_flow(seq: &Sequence, t: usize, s: usize, frames: &[flowdepth::pipeline::Frame]) -> flowdepth::Result<Grid<Option<[f32; 2]>>> {
     let (ft, fs) = (&frames[t], &frames[s]);
     let (w, h) = (ft.image.width, ft.image.height);
     let missing = || flowdepth::Error::invalid("ground truth", "frame has no depth");
     let depth_t = seq.frames[t].ground_truth(w, h)?.ok_or_else(missing)?;
     let depth_s = seq.frames[s].ground_truth(w, h)?.ok_or_else(missing)?;
     let t_ts = relative_pose(&ft.c2w, &fs.c2w);
-    let (k_inv, k_s) = (ft.intrinsics.inverse_matrix(), fs.intrinsics.matrix());
-    let mut flow = Grid::filled(w, h, None);
-    for (i, f) in flow.data.iter_mut().enumerate() {
-        let (c, r, z) = ((i % w) as f64, (i / w) as f64, f64::from(depth_t.data[i]));
-        if z <= 0.0 {
-            continue;
-        }
-        let p = t_ts * Point3::from(k_inv * Vector3::new(c, r, 1.0) * z);
-        let q = k_s * p.coords;
-        let (u, v) = (q.x / q.z, q.y / q.z);
-        if p.z <= 0.0 || !(u.round() >= 0.0 && v.round() >= 0.0 && u.round() < w as f64 && v.round() < h as f64) {
-            continue;
-        }
-        let z_s = f64::from(depth_s.data[v.round() as usize * w + u.round() as usize]);
-        if z_s > 0.0 && (z_s - p.z).abs() <= 0.05 * p.z {
-            *f = Some([u - c, v - r]);
-        }
-    }
-    Ok(flow)
+    let flow = rigid_flow(&depth_t, &ft.intrinsics, &fs.intrinsics, &t_ts);
+    let k_inv = ft.intrinsics.inverse_matrix();
+    let data = flow
+        .data
+        .iter()
+        .zip(&depth_t.data)
+        .enumerate()
+        .map(|(i, (&[du, dv], &z))| {
+            let (c, r) = ((i % w) as f64, (i / w) as f64);
+            let (u, v) = ((c + f64::from(du)).round(), (r + f64::from(dv)).round());
+            if !(u >= 0.0 && v >= 0.0 && u < w as f64 && v < h as f64) {
+                return None;
+            }
+            // The point's depth in the source camera, against the source's own depth there.
+            let z_in_s = (t_ts * Point3::from(k_inv * Vector3::new(c, r, 1.0) * f64::from(z))).z;
+            let z_s = f64::from(depth_s.data[v as usize * w + u as usize]);
+            (z_s > 0.0 && (z_s - z_in_s).abs() <= 0.05 * z_in_s).then_some([du, dv])
+        })
+        .collect();
+    Ok(Grid { width: w, height: h, data })
 }
 
-/// Mean end-point error of `flow` against `truth`, and after the least-squares affine field
-/// a + b x + c y of the difference is taken out.
-fn epe(flow: &FlowField, truth: &Grid<Option<[f64; 2]>>) -> (f64, f64) {
+/// Mean end-point error of `flow` against `truth` ([`score`]), and after the least-squares
+/// affine field a + b x + c y of the difference is taken out.
+fn epe(flow: &FlowField, truth: &Grid<Option<[f32; 2]>>) -> flowdepth::Result<(f64, f64)> {
     let w = truth.width;
     let diffs: Vec<(Vector3<f64>, [f64; 2])> = truth
         .data
         .iter()
         .zip(&flow.data)
         .enumerate()
-        .filter_map(|(i, (g, e))| g.map(|g| (Vector3::new(1.0, (i % w) as f64 / w as f64, (i / w) as f64 / w as f64), [f64::from(e[0]) - g[0], f64::from(e[1]) - g[1]])))
+        .filter_map(|(i, (g, e))| g.map(|g| (Vector3::new(1.0, (i % w) as f64 / w as f64, (i / w) as f64 / w as f64), [f64::from(e[0] - g[0]), f64::from(e[1] - g[1])])))
         .collect();
-    let n = diffs.len().max(1) as f64;
     let mut ata = Matrix3::zeros();
     let (mut atu, mut atv) = (Vector3::zeros(), Vector3::zeros());
     for (x, d) in &diffs {
@@ -85,9 +88,8 @@ fn epe(flow: &FlowField, truth: &Grid<Option<[f64; 2]>>) -> (f64, f64) {
     }
     let inv = ata.try_inverse().unwrap_or_else(Matrix3::zeros);
     let (a, b) = (inv * atu, inv * atv);
-    let raw = diffs.iter().map(|(_, d)| d[0].hypot(d[1])).sum::<f64>() / n;
-    let affine = diffs.iter().map(|(x, d)| (d[0] - a.dot(x)).hypot(d[1] - b.dot(x))).sum::<f64>() / n;
-    (raw, affine)
+    let affine = diffs.iter().map(|(x, d)| (d[0] - a.dot(x)).hypot(d[1] - b.dot(x))).sum::<f64>() / diffs.len().max(1) as f64;
+    Ok((score(flow, truth)?.epe, affine))
 }
 
 fn main() -> flowdepth::Result<()> {
@@ -114,11 +116,11 @@ fn main() -> flowdepth::Result<()> {
         for t in targets.clone().step_by(10) {
             for s in select_sources(&centres, t, 0.12, 1).frames() {
                 let (ft, fs) = (&frames[t], &frames[s]);
-                let truth = rigid_flow(seq, t, s, &frames)?;
+                let truth = visible_rigid_flow(seq, t, s, &frames)?;
                 let prior = PosePrior { k_target: ft.intrinsics, k_source: fs.intrinsics, t_ts: relative_pose(&ft.c2w, &fs.c2w) };
                 for (k, (_, estimator)) in flows.iter().enumerate() {
                     let flow = estimator.estimate(&ft.image, &fs.image, Some(&prior))?;
-                    errors[k].push(epe(&flow, &truth));
+                    errors[k].push(epe(&flow, &truth)?);
                     if k > 0 {
                         continue;
                     }
@@ -128,7 +130,7 @@ fn main() -> flowdepth::Result<()> {
                         let Some(g) = g else { continue };
                         let (x, y) = ((i % w) as f64, (i / w) as f64);
                         let (Some(it), Some(gx0), Some(gx1), Some(gy0), Some(gy1)) = (grey(&ft.image, x, y), grey(&ft.image, x - 1.0, y), grey(&ft.image, x + 1.0, y), grey(&ft.image, x, y - 1.0), grey(&ft.image, x, y + 1.0)) else { continue };
-                        let (Some(rigid), Some(built_in)) = (grey(&fs.image, x + g[0], y + g[1]), grey(&fs.image, x + f64::from(e[0]), y + f64::from(e[1]))) else { continue };
+                        let (Some(rigid), Some(built_in)) = (grey(&fs.image, x + f64::from(g[0]), y + f64::from(g[1])), grey(&fs.image, x + f64::from(e[0]), y + f64::from(e[1]))) else { continue };
                         let textured = (0.5 * (gx1 - gx0)).hypot(0.5 * (gy1 - gy0)) > 30.0;
                         for (j, err) in [(0, rigid), (1, built_in)] {
                             for slot in [j, j + 2].into_iter().filter(|&slot| slot < 2 || textured) {

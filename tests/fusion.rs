@@ -385,20 +385,28 @@ fn a_supplied_flow_no_pair_takes_is_refused_before_any_flow_is_computed() {
     }
 }
 
-/// Every (target, source) pair of the window under `opts`, targets in order.
-fn source_pairs(frames: &[Frame], opts: &Options) -> Vec<(usize, usize)> {
-    let centres = opts.centres(frames);
-    (0..frames.len()).flat_map(|t| opts.sources(&centres, t).frames().map(move |s| (t, s)).collect::<Vec<_>>()).collect()
+/// The window of the `--flow-dir` tests.
+struct FlowDirWindow {
+    frames: Vec<Frame>,
+    opts: Options,
+    centres: Vec<nalgebra::Vector3<f64>>,
+    /// Every (target, source) pair, targets in order.
+    pairs: Vec<(usize, usize)>,
+}
+
+fn flow_dir_window() -> FlowDirWindow {
+    let (frames, _) = room(6);
+    let opts = options(FusionMode::Classical);
+    let centres = opts.centres(&frames);
+    let pairs = (0..frames.len()).flat_map(|t| opts.sources(&centres, t).frames().map(move |s| (t, s)).collect::<Vec<_>>()).collect();
+    FlowDirWindow { frames, opts, centres, pairs }
 }
 
 /// A folder of flows missing the last target's file ends the run before any target is
 /// computed, naming the file; a further frame's missing file only leaves the fit.
 #[test]
 fn a_flow_folder_missing_a_pair_is_refused_before_any_target() {
-    let (frames, _) = room(6);
-    let opts = options(FusionMode::Classical);
-    let centres = opts.centres(&frames);
-    let pairs = source_pairs(&frames, &opts);
+    let FlowDirWindow { frames, opts, centres, pairs } = flow_dir_window();
     let targets: std::collections::BTreeSet<usize> = pairs.iter().map(|p| p.0).collect();
     assert!(targets.len() >= 3, "the test needs several targets: {pairs:?}");
     let dir = tempfile::tempdir().unwrap();
@@ -432,10 +440,7 @@ fn a_flow_folder_missing_a_pair_is_refused_before_any_target() {
 /// does a further frame's file of the wrong size (one that is missing only leaves the fit).
 #[test]
 fn a_flow_folder_with_a_wrong_size_file_is_refused_before_any_target() {
-    let (frames, _) = room(6);
-    let opts = options(FusionMode::Classical);
-    let centres = opts.centres(&frames);
-    let pairs = source_pairs(&frames, &opts);
+    let FlowDirWindow { frames, opts, centres, pairs } = flow_dir_window();
     let (&last, _) = pairs.split_last().unwrap();
     let name = |(t, s): (usize, usize), ext: &str| format!("{}_{}.{ext}", frames[t].name, frames[s].name);
     let external = BTreeMap::new();
@@ -452,23 +457,20 @@ fn a_flow_folder_with_a_wrong_size_file_is_refused_before_any_target() {
         assert!(matches!(&r, Err(Error::File { path, message }) if path.ends_with(file) && message == &expected), "{file}: {r:?}");
         assert_eq!(handed, 0, "{file}: targets computed before the refusal");
     };
+    let dir = tempfile::tempdir().unwrap();
+    let write = |pair: (usize, usize), ext: &str, flow: &FlowField| flowdepth::io::write_flow(dir.path().join(name(pair, ext)), flow).unwrap();
+    pairs[..pairs.len() - 1].iter().for_each(|&pair| write(pair, "npy", &pair_flow(&frames, pair.0, pair.1)));
     for ext in ["flo", "npy", "png"] {
-        let dir = tempfile::tempdir().unwrap();
-        for &pair in &pairs[..pairs.len() - 1] {
-            flowdepth::io::write_flow(dir.path().join(name(pair, "npy")), &pair_flow(&frames, pair.0, pair.1)).unwrap();
-        }
-        flowdepth::io::write_flow(dir.path().join(name(last, ext)), &small).unwrap();
+        write(last, ext, &small);
         refused(dir.path(), &opts, &name(last, ext));
+        std::fs::remove_file(dir.path().join(name(last, ext))).unwrap();
     }
     // A further frame fitting the poses' scale: its file, where there is one, is checked too.
-    let dir = tempfile::tempdir().unwrap();
-    for &pair in &pairs {
-        flowdepth::io::write_flow(dir.path().join(name(pair, "npy")), &pair_flow(&frames, pair.0, pair.1)).unwrap();
-    }
+    write(last, "npy", &pair_flow(&frames, last.0, last.1));
     let fitting = Options { scale_from: ScaleFrom::Poses, ..opts };
     let t = last.0;
     let further = *fitting.scale_frames(&centres, t, &fitting.sources(&centres, t)).first().expect("the test needs a further frame");
-    flowdepth::io::write_flow(dir.path().join(name((t, further), "flo")), &small).unwrap();
+    write((t, further), "flo", &small);
     refused(dir.path(), &fitting, &name((t, further), "flo"));
 }
 
