@@ -12,7 +12,7 @@ use std::path::Path;
 use ::image::codecs::png::PngDecoder;
 use ::image::{ColorType, DynamicImage, ImageDecoder, Rgb};
 
-use super::{decode_png, encode_png, read_with, write_with};
+use super::{decode_png, encode_png, not_png, read_with, write_with};
 use crate::grid::{FlowField, Grid};
 
 const OFFSET: f32 = 32768.0;
@@ -26,7 +26,7 @@ fn not_rgb16(color: ColorType) -> String {
 /// the pixels need not be there), with the checks of [`decode_kitti_flow_png`] but on the
 /// pixels.
 pub fn kitti_flow_png_size(head: &[u8]) -> Result<(usize, usize), String> {
-    let decoder = PngDecoder::new(Cursor::new(head)).map_err(|e| format!("not a valid PNG: {e}"))?;
+    let decoder = PngDecoder::new(Cursor::new(head)).map_err(not_png)?;
     if decoder.color_type() != ColorType::Rgb16 {
         return Err(not_rgb16(decoder.color_type()));
     }

@@ -80,7 +80,12 @@ fn write_with(path: &Path, encoded: Result<Vec<u8>, String>) -> Result<()> {
 
 /// Decodes PNG bytes (any colour type and bit depth).
 fn decode_png(bytes: &[u8]) -> Result<DynamicImage, String> {
-    ::image::load_from_memory_with_format(bytes, ImageFormat::Png).map_err(|e| format!("not a valid PNG: {e}"))
+    ::image::load_from_memory_with_format(bytes, ImageFormat::Png).map_err(not_png)
+}
+
+/// The message for bytes the PNG decoder refused.
+fn not_png(e: ::image::ImageError) -> String {
+    format!("not a valid PNG: {e}")
 }
 
 /// Encodes `width` x `height` pixels of type `P` (row-major samples) as PNG.

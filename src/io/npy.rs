@@ -129,9 +129,9 @@ fn py_shape(dims: &[String]) -> String {
 }
 
 /// The width, height and dtype of an array of shape (H, W, *trailing) from its header (in
-/// `bytes`, which may end before the data), checked against `data_len`, the bytes after it;
-/// and the header's length.
-fn raster_layout(bytes: &[u8], data_len: impl FnOnce(usize) -> usize, trailing: &[usize]) -> Result<(usize, usize, Dtype, usize), String> {
+/// `bytes`, which may end before the data), checked against `file_len`, the whole file's
+/// length; and the header's length.
+fn raster_layout(bytes: &[u8], file_len: usize, trailing: &[usize]) -> Result<(usize, usize, Dtype, usize), String> {
     let (dict, data) = split_header(bytes)?;
     let header_len = bytes.len() - data.len();
     let (dtype, shape) = parse_header(dict)?;
@@ -146,13 +146,13 @@ fn raster_layout(bytes: &[u8], data_len: impl FnOnce(usize) -> usize, trailing: 
     };
     check_size(width, height)?;
     let channels: usize = trailing.iter().product();
-    check_len(width * height * channels * dtype.bytes, data_len(header_len))?;
+    check_len(width * height * channels * dtype.bytes, file_len.saturating_sub(header_len))?;
     Ok((width, height, dtype, header_len))
 }
 
 /// Decodes an array of shape (H, W, *trailing) to (width, height, values).
 fn decode_raster(bytes: &[u8], trailing: &[usize]) -> Result<(usize, usize, Vec<f32>), String> {
-    let (width, height, dtype, header_len) = raster_layout(bytes, |header| bytes.len() - header, trailing)?;
+    let (width, height, dtype, header_len) = raster_layout(bytes, bytes.len(), trailing)?;
     Ok((width, height, dtype.values(&bytes[header_len..])))
 }
 
@@ -160,7 +160,7 @@ fn decode_raster(bytes: &[u8], trailing: &[usize]) -> Result<(usize, usize, Vec<
 /// `head` (the header; the data need not be there), with the checks of [`decode_npy_flow`]
 /// but on the values.
 pub fn npy_flow_size(head: &[u8], file_len: usize) -> Result<(usize, usize), String> {
-    raster_layout(head, |header| file_len.saturating_sub(header), &[2]).map(|(w, h, _, _)| (w, h))
+    raster_layout(head, file_len, &[2]).map(|(w, h, _, _)| (w, h))
 }
 
 /// A version 1.0 file: preamble, the header `dict` padded to a multiple of 64 bytes, data.
