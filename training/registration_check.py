@@ -37,16 +37,18 @@ H, W = 480, 640
 ROWS, COLS = np.mgrid[0:H, 0:W].astype(np.float64)
 
 
-def read_frame(root, i, icl):
-    """Grey image and depth (m, 0 = none) of frame i."""
-    if icl:
-        image, depth = f"{root}/image/{i:05d}.jpg", f"{root}/depth/{i:05d}.png"
-    else:
-        image, depth = f"{root}/frame-{i:06d}.color.jpg", f"{root}/frame-{i:06d}.depth.png"
-    grey = cv2.imread(image, cv2.IMREAD_COLOR).astype(np.float64).mean(axis=2)
-    z = cv2.imread(depth, cv2.IMREAD_UNCHANGED).astype(np.float64)
+def read_depth(root, i, icl):
+    """Depth (m, 0 = none) of frame i."""
+    z = cv2.imread(f"{root}/depth/{i:05d}.png" if icl else f"{root}/frame-{i:06d}.depth.png", cv2.IMREAD_UNCHANGED).astype(np.float64)
     z[z == 65535] = 0
-    return grey, z / 1000.0
+    return z / 1000.0
+
+
+def read_frame(root, i, icl):
+    """Colour-gradient magnitude (grey levels, 3x3 Sobel) and depth of frame i."""
+    grey = cv2.imread(f"{root}/image/{i:05d}.jpg" if icl else f"{root}/frame-{i:06d}.color.jpg", cv2.IMREAD_COLOR).astype(np.float64).mean(axis=2)
+    gm = np.hypot(cv2.Sobel(grey, cv2.CV_64F, 1, 0, ksize=3), cv2.Sobel(grey, cv2.CV_64F, 0, 1, ksize=3))
+    return gm, read_depth(root, i, icl)
 
 
 def register(z, b, f_from, c_from, f_to=COLOUR_F, c_to=(320.0, 240.0)):
@@ -67,9 +69,8 @@ def register(z, b, f_from, c_from, f_to=COLOUR_F, c_to=(320.0, 240.0)):
 def edge_score(frames, b, camera):
     """Mean colour gradient at the registered depth's edges, averaged over frames."""
     scores = []
-    for grey, z in frames:
+    for gm, z in frames:
         r = register(z, b, *camera)
-        gm = np.hypot(cv2.Sobel(grey, cv2.CV_64F, 1, 0, ksize=3), cv2.Sobel(grey, cv2.CV_64F, 0, 1, ksize=3))
         lz = np.log(np.where(r > 0, r, 1.0))
         across_x = (r[:, 1:] > 0) & (r[:, :-1] > 0) & (np.abs(lz[:, 1:] - lz[:, :-1]) > 0.1)
         across_y = (r[1:] > 0) & (r[:-1] > 0) & (np.abs(lz[1:] - lz[:-1]) > 0.1)
@@ -129,7 +130,7 @@ def main():
         rows = []
         for path in sorted(glob.glob(os.path.join(folder, "depth", "*.npy"))):
             i = int(os.path.basename(path).split("_")[-1].split(".")[0])
-            z = read_frame(kitchen, i, False)[1]
+            z = read_depth(kitchen, i, False)
             pred = np.load(path)
             rows.append([metrics(pred, register(z, b, *seven), median_scaling=True)["abs_rel"] for b in (zero, fitted)])
         r = np.mean(rows, axis=0)
