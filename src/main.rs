@@ -186,6 +186,10 @@ enum BenchCommand {
         /// accurate.
         #[arg(long, default_value = "medium")]
         preset: Preset,
+        /// Also print the network + refinement row target by target, with each image's
+        /// median scale and the median of its pixels' gt / pred.
+        #[arg(long)]
+        per_target: bool,
         #[command(flatten)]
         fusion: FusionArgs,
     },
@@ -235,8 +239,8 @@ fn main() -> ExitCode {
             bench::geometry::run(threads, runs).map(|report| print!("{report}"))
         }
         Command::Bench { which: BenchCommand::Flow { data, runs } } => bench::flow::run(&data, threads, runs).map(|_| ()),
-        Command::Bench { which: BenchCommand::Fusion { data, step, sources_per_side, pose_smoothing, scale_sources, scale_from, split, preset, fusion } } => fusion.fusions(threads, None).and_then(|f| {
-            let settings = bench::fusion::Settings { step: step.max(1), sources_per_side, pose_smoothing, scale_sources, scale_from, split, preset };
+        Command::Bench { which: BenchCommand::Fusion { data, step, sources_per_side, pose_smoothing, scale_sources, scale_from, split, preset, per_target, fusion } } => fusion.fusions(threads, None).and_then(|f| {
+            let settings = bench::fusion::Settings { step: step.max(1), sources_per_side, pose_smoothing, scale_sources, scale_from, split, preset, per_target };
             bench::fusion::run(&data, f.network(), &settings).map(|report| print!("{report}"))
         }),
         Command::Bench { which: BenchCommand::Pipeline { runs, fusion } } => fusion.fusions(threads, None).and_then(|f| {

@@ -27,7 +27,9 @@
 //!
 //! Also the mean abs_rel of the network's pixels by decile of its fused confidence, metric
 //! and with each image median-scaled first (the part of the error the confidence ranks
-//! within an image, without the image's global scale error).
+//! within an image, without the image's global scale error). With `--per-target`, the
+//! network + refinement row target by target, with each image's median scale beside the
+//! median of its pixels' gt / pred ([`crate::eval::metrics::median_ratio`]).
 
 use std::collections::HashMap;
 use std::fmt::Write as _;
@@ -42,7 +44,7 @@ use crate::api::config::enum_name;
 use crate::error::Result;
 use crate::eval::datasets::{Sequence, icl_nuim, seven_scenes};
 use crate::eval::fusion_data::{PoseNoise, estimate_one, perturb_frames};
-use crate::eval::metrics::{EvalSettings, Report, image_report, mean_report};
+use crate::eval::metrics::{EvalSettings, Report, image_report, mean_report, median_ratio};
 use crate::flow::builtin::{BuiltinFlow, Preset};
 use crate::flow::{FlowEstimator, FlowProvider, PosePrior};
 use crate::fusion::classical::ClassicalFusion;
@@ -141,6 +143,8 @@ pub struct Settings {
     pub split: Split,
     /// Built-in flow preset of the proposals.
     pub preset: Preset,
+    /// Also print the network + refinement row target by target.
+    pub per_target: bool,
 }
 
 /// The pose noise on every source: exactly 1 deg and 5 cm.
@@ -169,6 +173,9 @@ struct Scores {
     /// Per decile of fused confidence (network + refinement): (sum of abs_rel, sum of
     /// median-scaled abs_rel, pixels).
     deciles: Vec<(f64, f64, usize)>,
+    /// With `per_target`, network + refinement per target: frame, flow proposals, its
+    /// report and the median of its pixels' gt / pred.
+    targets: Vec<(String, usize, Report, f64)>,
 }
 
 fn masked(p: &Proposal, threshold: f32) -> ScalarMap {
@@ -184,7 +191,7 @@ fn evaluate(sequence: &Sequence, targets: Range<usize>, settings: &Settings, flo
     let none = Fusions::new(None);
     let classical = ClassicalFusion::default();
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut scores = Scores { rows: vec![Vec::new(); ROWS.len()], coverage: Vec::new(), dense: vec![true; ROWS.len()], deciles: vec![(0.0, 0.0, 0); 10] };
+    let mut scores = Scores { rows: vec![Vec::new(); ROWS.len()], coverage: Vec::new(), dense: vec![true; ROWS.len()], deciles: vec![(0.0, 0.0, 0); 10], targets: Vec::new() };
     // (confidence, abs_rel, median-scaled abs_rel) of every scored pixel.
     let mut all_conf: Vec<(f32, f32, f32)> = Vec::new();
     for t in targets.step_by(settings.step) {
@@ -248,6 +255,10 @@ fn evaluate(sequence: &Sequence, targets: Range<usize>, settings: &Settings, flo
             if let Some(r) = image_report(pred, &gt, &metrics)? {
                 if i == REFINED {
                     refined_scale = r.median_scaled.scale.unwrap_or(1.0) as f32;
+                    if settings.per_target {
+                        let ratio = median_ratio(pred, &gt, &metrics)?.unwrap_or(f64::NAN);
+                        scores.targets.push((sequence.frames[t].name.clone(), refined.sources.len(), r, ratio));
+                    }
                 }
                 scores.rows[i].push(r);
             }
@@ -336,6 +347,14 @@ pub fn run(data_root: &Path, network: Option<&OnnxFusion>, settings: &Settings) 
                 cells(|d| d.0),
                 cells(|d| d.1)
             );
+        }
+        if !s.targets.is_empty() {
+            let _ = writeln!(out, "\nNetwork + refinement, target by target (`scale`: median(gt) / median(pred), the factor of the median-scaled columns; `median ratio`: the median of the pixels' gt / pred, which a view whose depths fall in two modes can hold far from it):\n");
+            let _ = writeln!(out, "| target | flow proposals | abs_rel | abs_rel (med.) | scale | median ratio |\n|---|---|---|---|---|---|");
+            for (frame, sources, r, ratio) in &s.targets {
+                let _ = writeln!(out, "| {frame} | {sources} | {:.4} | {:.4} | {:.4} | {ratio:.4} |", r.raw.abs_rel, r.median_scaled.abs_rel, r.median_scaled.scale.unwrap_or(f64::NAN));
+            }
+            out.push('\n');
         }
         out.push('\n');
     }

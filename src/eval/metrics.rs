@@ -157,6 +157,15 @@ pub fn image_report(pred: &ScalarMap, gt: &ScalarMap, settings: &EvalSettings) -
     Ok(raw.zip(median_scaled).map(|(raw, median_scaled)| Report { raw, median_scaled }))
 }
 
+/// The median over the used pixels of gt / pred; `Ok(None)` when no pixel counts. Beside
+/// the median-scaled metrics' median(gt) / median(pred): where an image's depths fall in
+/// two modes and its median pixel sits at the edge of one, a small shift of the share of
+/// pixels between the modes moves that factor far from this one.
+pub fn median_ratio(pred: &ScalarMap, gt: &ScalarMap, settings: &EvalSettings) -> Result<Option<f64>> {
+    let pixels = used_pixels(pred, gt, settings)?;
+    Ok(median(pixels.iter().map(|&(g, p)| g / p).collect()))
+}
+
 /// The mean of per-image metrics; `None` for no image.
 pub fn mean_metrics<'a>(images: impl IntoIterator<Item = &'a DepthMetrics>) -> Option<MeanMetrics> {
     let images: Vec<&DepthMetrics> = images.into_iter().collect();
@@ -480,6 +489,17 @@ mod tests {
         assert_eq!(median(vec![4.0, 1.0, 10.0, 2.0]), Some(3.0));
         let m = metrics(&map(2, 2, &[1.0; 4]), &map(2, 2, &[1.0, 2.0, 3.0, 10.0]), &no_crop(80.0, true));
         assert_eq!(m.scale, Some(2.5));
+    }
+
+    #[test]
+    fn median_ratio_follows_the_typical_pixel_where_the_ratio_of_medians_does_not() {
+        // Two modes, 1 and 3 m; the one pixel between them is predicted in the far mode.
+        let (gt, pred) = (map(5, 1, &[1.0, 1.0, 2.0, 3.0, 3.0]), map(5, 1, &[1.0, 1.0, 3.0, 3.0, 3.0]));
+        let settings = no_crop(80.0, true);
+        assert_eq!(metrics(&pred, &gt, &settings).scale, Some(2.0 / 3.0));
+        assert_eq!(median_ratio(&pred, &gt, &settings).unwrap(), Some(1.0));
+        assert_eq!(median_ratio(&map(2, 1, &[2.0, 0.0]), &map(2, 1, &[1.0, 5.0]), &settings).unwrap(), Some(0.5));
+        assert_eq!(median_ratio(&map(1, 1, &[0.0]), &map(1, 1, &[1.0]), &settings).unwrap(), None);
     }
 
     #[test]
