@@ -111,13 +111,15 @@ def main():
         return
     seven = (DEPTH_F, (320.0, 240.0))
     load = lambda frames: [read_frame(kitchen, i, False) for i in frames]
-    fitted, fit_score = fit_offset(load(range(0, 200, 4)), seven)
+    fit_frames = load(range(0, 200, 4))
+    fitted, _ = fit_offset(fit_frames, seven)
     zero = np.zeros(3)
     print("## Edge alignment of the registered 7-Scenes ground truth (mean colour gradient at its depth edges)\n")
     print(f"Fitted on frames 0, 4, ..., 196: b = ({fitted[0]:+.4f}, {fitted[1]:+.4f}, {fitted[2]:+.4f}) m\n")
     print("| frames | shared centre (MANIFEST.md) | fitted b |\n|---|---|---|")
-    for label, frames in [("0-196, every 4th (fitted on)", range(0, 200, 4)), ("2-198, every 4th", range(2, 200, 4)), ("200-296, every 4th (held out)", range(200, 300, 4))]:
-        loaded = load(frames)
+    # Each table row's frames are loaded when it is printed (the fit's are reused).
+    for label, frames in [("0-196, every 4th (fitted on)", lambda: fit_frames), ("2-198, every 4th", lambda: load(range(2, 200, 4))), ("200-296, every 4th (held out)", lambda: load(range(200, 300, 4)))]:
+        loaded = frames()
         print(f"| {label} | {edge_score(loaded, zero, seven):.2f} | {edge_score(loaded, fitted, seven):.2f} |")
     icl_frames = [read_frame(icl, i, True) for i in range(0, 150, 4)]
     icl_camera = (COLOUR_F, (319.5, 239.5), COLOUR_F, (319.5, 239.5))
