@@ -4,7 +4,7 @@
 # in ONNX Runtime with dynamic H/W and matches torch, that the sidecar is what
 # FusionModelConfig accepts, that contract.py and write_card.py agree with their hand
 # examples, that flowdepth runs the smoke model (and a probe model) exactly as contract.py
-# does, that compare_validation.py agrees with its hand examples and scores it, and that write_card.py writes its card.
+# does, that compare_validation.py and shape_check.py agree with their hand examples, that compare_validation.py scores it, and that write_card.py writes its card.
 #
 #   training/test_smoke.sh BIN        # BIN: a flowdepth binary, debug or release
 #   FLOWDEPTH_BIN=BIN training/test_smoke.sh
@@ -27,6 +27,7 @@ start=$SECONDS
 /usr/bin/python3 training/test_write_card.py >/dev/null
 .venv/bin/python training/test_contract.py >/dev/null
 .venv/bin/python training/test_compare_validation.py >/dev/null
+.venv/bin/python training/test_shape_check.py >/dev/null
 "$bin" export-fusion-data --out "$tmp/data" --source synthetic:4 --seed 3 --threads 2 >/dev/null
 OPENBLAS_NUM_THREADS=1 /usr/bin/python3 training/train_fusion.py --data "$tmp/data" --out "$tmp/models" \
     --run "$tmp/run" --steps 3 --seed 1 --threads 2 --smoke >"$tmp/train.log" 2>&1 || { cat "$tmp/train.log"; exit 1; }
