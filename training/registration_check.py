@@ -66,14 +66,21 @@ def register(z, b, f_from, c_from, f_to=COLOUR_F, c_to=(320.0, 240.0)):
     return out.reshape(H, W)
 
 
+def depth_edges(z, valid):
+    """The depth edges of z: (across_x, across_y), the pairs of horizontal and of vertical
+    4-neighbours, both valid, whose ln z differ by more than 0.1."""
+    lz = np.log(np.where(valid, z, 1.0))
+    across_x = valid[:, 1:] & valid[:, :-1] & (np.abs(lz[:, 1:] - lz[:, :-1]) > 0.1)
+    across_y = valid[1:] & valid[:-1] & (np.abs(lz[1:] - lz[:-1]) > 0.1)
+    return across_x, across_y
+
+
 def edge_score(frames, b, camera):
     """Mean colour gradient at the registered depth's edges, averaged over frames."""
     scores = []
     for gm, z in frames:
         r = register(z, b, *camera)
-        lz = np.log(np.where(r > 0, r, 1.0))
-        across_x = (r[:, 1:] > 0) & (r[:, :-1] > 0) & (np.abs(lz[:, 1:] - lz[:, :-1]) > 0.1)
-        across_y = (r[1:] > 0) & (r[:-1] > 0) & (np.abs(lz[1:] - lz[:-1]) > 0.1)
+        across_x, across_y = depth_edges(r, r > 0)
         at = np.concatenate([(0.5 * (gm[:, 1:] + gm[:, :-1]))[across_x], (0.5 * (gm[1:] + gm[:-1]))[across_y]])
         scores.append(at.mean())
     return float(np.mean(scores))

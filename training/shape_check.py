@@ -21,8 +21,14 @@ import argparse
 import glob
 import os
 
+import sys
+
 import cv2
 import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from eval_heldout import MAX_DEPTH, MIN_DEPTH  # noqa: E402
+from registration_check import depth_edges  # noqa: E402
 
 BANDS = 6
 EDGE_BINS = [0, 2, 4, 8, 16, np.inf]
@@ -44,10 +50,9 @@ def contrast(d, gt):
 
 
 def edge_distance(gt, valid):
-    lz = np.log(np.where(valid, gt, 1.0))
+    """Distance in pixels to the nearest pixel on either side of a depth edge."""
+    dx, dy = depth_edges(gt, valid)
     edge = np.zeros(gt.shape, bool)
-    dx = (np.abs(np.diff(lz, axis=1)) > 0.1) & valid[:, 1:] & valid[:, :-1]
-    dy = (np.abs(np.diff(lz, axis=0)) > 0.1) & valid[1:] & valid[:-1]
     edge[:, 1:] |= dx
     edge[:, :-1] |= dx
     edge[1:] |= dy
@@ -72,7 +77,7 @@ def main():
         net = np.load(os.path.join(args.net, "depth", name))
         prop = np.load(os.path.join(args.proposals, "depth", name))
         conf = np.load(os.path.join(args.proposals, "confidence", name))
-        valid = (gt > 1e-3) & (gt < 10)
+        valid = (gt > MIN_DEPTH) & (gt < MAX_DEPTH)
         confident = valid & (prop > 0) & (conf >= 0.5)
         acc = per_range[r]
         acc["images"] += 1
@@ -80,7 +85,7 @@ def main():
             acc["contrast"].append((contrast(prop[confident], gt[confident]), contrast(net[confident], gt[confident])))
         s = np.median(gt[valid]) / np.median(net[valid])
         log_ratio = np.log(s * net[valid] / gt[valid])
-        rel_err = np.abs(np.clip(s * net[valid], 1e-3, 10) - gt[valid]) / gt[valid]
+        rel_err = np.abs(np.clip(s * net[valid], MIN_DEPTH, MAX_DEPTH) - gt[valid]) / gt[valid]
         rows = np.nonzero(valid)[0] * BANDS // gt.shape[0]
         acc["band"] += [np.bincount(rows, log_ratio, BANDS), np.bincount(rows, minlength=BANDS)]
         bins = np.digitize(edge_distance(gt, valid)[valid], EDGE_BINS[1:-1])
