@@ -31,14 +31,20 @@ import contract as C  # noqa: E402
 MIN_DEPTH, MAX_DEPTH = 1e-3, 10.0
 
 
+def scaled(p, g, median_scaling):
+    """The prediction p of the ground truth g (float64, pixels with both) as the metrics
+    score it: multiplied by median(g) / median(p) if median_scaling, clipped to the valid range."""
+    if median_scaling:
+        p = p * np.median(g) / np.median(p)
+    return np.clip(p, MIN_DEPTH, MAX_DEPTH)
+
+
 def metrics(pred, gt, median_scaling):
     m = (gt > MIN_DEPTH) & (gt < MAX_DEPTH) & (pred > 0)
     if not m.any():
         return None
-    g, p = gt[m].astype(np.float64), pred[m].astype(np.float64)
-    if median_scaling:
-        p = p * np.median(g) / np.median(p)
-    p = np.clip(p, MIN_DEPTH, MAX_DEPTH)
+    g = gt[m].astype(np.float64)
+    p = scaled(pred[m].astype(np.float64), g, median_scaling)
     ratio = np.maximum(g / p, p / g)
     return {"abs_rel": float(np.mean(np.abs(p - g) / g)), "sq_rel": float(np.mean((p - g) ** 2 / g)),
             "rmse": float(np.sqrt(np.mean((p - g) ** 2))), "rmse_log": float(np.sqrt(np.mean((np.log(p) - np.log(g)) ** 2))),

@@ -66,6 +66,11 @@ def register(z, b, f_from, c_from, f_to=COLOUR_F, c_to=(320.0, 240.0)):
     return out.reshape(H, W)
 
 
+def frame_number(path):
+    """The frame number of a `flowdepth eval` output file (`<sequence>_<frame>.npy`)."""
+    return int(os.path.basename(path).rsplit("_", 1)[-1].split(".")[0])
+
+
 def depth_edges(z, valid):
     """The depth edges of z: (across_x, across_y), the pairs of horizontal and of vertical
     4-neighbours, both valid, whose ln z differ by more than 0.1."""
@@ -138,8 +143,7 @@ def main():
     for folder in args.eval:
         rows = []
         for path in sorted(glob.glob(os.path.join(folder, "depth", "*.npy"))):
-            i = int(os.path.basename(path).split("_")[-1].split(".")[0])
-            z = read_depth(kitchen, i, False)
+            z = read_depth(kitchen, frame_number(path), False)
             pred = np.load(path)
             rows.append([metrics(pred, register(z, b, *seven), median_scaling=True)["abs_rel"] for b in (zero, fitted)])
         r = np.mean(rows, axis=0)

@@ -27,15 +27,11 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from eval_heldout import MAX_DEPTH, MIN_DEPTH  # noqa: E402
-from registration_check import depth_edges  # noqa: E402
+from eval_heldout import MAX_DEPTH, MIN_DEPTH, scaled  # noqa: E402
+from registration_check import depth_edges, frame_number  # noqa: E402
 
 BANDS = 6
 EDGE_BINS = [0, 2, 4, 8, 16, np.inf]
-
-
-def frame_number(path):
-    return int(os.path.basename(path).rsplit("_", 1)[-1].split(".")[0])
 
 
 def contrast(d, gt):
@@ -83,9 +79,10 @@ def main():
         acc["images"] += 1
         if confident.sum() >= 1000:
             acc["contrast"].append((contrast(prop[confident], gt[confident]), contrast(net[confident], gt[confident])))
-        s = np.median(gt[valid]) / np.median(net[valid])
-        log_ratio = np.log(s * net[valid] / gt[valid])
-        rel_err = np.abs(np.clip(s * net[valid], MIN_DEPTH, MAX_DEPTH) - gt[valid]) / gt[valid]
+        # The bias before the clip to the valid range, the error as the metrics score it.
+        log_ratio = np.log(np.median(gt[valid]) / np.median(net[valid]) * net[valid] / gt[valid])
+        g = gt[valid].astype(np.float64)
+        rel_err = np.abs(scaled(net[valid].astype(np.float64), g, median_scaling=True) - g) / g
         rows = np.nonzero(valid)[0] * BANDS // gt.shape[0]
         acc["band"] += [np.bincount(rows, log_ratio, BANDS), np.bincount(rows, minlength=BANDS)]
         bins = np.digitize(edge_distance(gt, valid)[valid], EDGE_BINS[1:-1])
